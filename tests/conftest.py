@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Any, Coroutine
+from typing import Any, Callable, Coroutine
 
 import pytest
 
@@ -25,6 +25,40 @@ def run_async(coro: Coroutine[Any, Any, Any]) -> Any:
     from runtime.loop import run
 
     return run(coro, loop_kind())  # type: ignore[arg-type]
+
+
+async def eventually(cond: Callable[[], bool], timeout: float = 10.0, step: float = 0.01) -> bool:
+    """Wait until ``cond()`` holds, ``timeout`` s at most; returns whether it held.
+
+    Tests on live sockets and ptys wait for the condition they check instead of sleeping a fixed time
+    and then reading a counter: a loaded machine runs the twins late, never wrong."""
+    import asyncio
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return bool(cond())
+        await asyncio.sleep(step)
+    return True
+
+
+async def quiet(value: Callable[[], Any], settle: float = 0.3, timeout: float = 10.0) -> Any:
+    """Wait until ``value()`` has not changed for ``settle`` s (``timeout`` s at most) and return it:
+    "the stream has drained" for a receiver whose sender stopped."""
+    import asyncio
+    import time
+
+    deadline = time.monotonic() + timeout
+    last, since = value(), time.monotonic()
+    while time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+        v = value()
+        if v != last:
+            last, since = v, time.monotonic()
+        elif time.monotonic() - since >= settle:
+            break
+    return last
 
 
 @pytest.fixture

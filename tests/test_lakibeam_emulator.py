@@ -17,7 +17,7 @@ from drivers.udp_link import UdpLink
 from runtime.emulators.lakibeam import Faults, LakibeamEmulator, LakibeamHttpFake, StaticPose
 from runtime.messages import LaserScan
 from runtime.sim.world import RoutePose, World
-from tests.conftest import run_async
+from tests.conftest import eventually, quiet, run_async
 
 WORLD = World.default()
 
@@ -42,11 +42,16 @@ class Rx:
         return int(self.link.local_address[1])
 
 
+async def _drained(rx: Rx) -> None:
+    """After the senders stopped: wait until the receiver has read everything the kernel holds."""
+    await quiet(lambda: rx.link.datagrams + rx.link.foreign)
+
+
 async def _run(rx: Rx, emu: LakibeamEmulator, seconds: float) -> Dict[str, int]:
     await emu.start()
     await asyncio.sleep(seconds)
     await emu.stop()
-    await asyncio.sleep(0.05)
+    await _drained(rx)
     st = rx.link.stats()
     rx.link.close()
     return st
@@ -121,11 +126,17 @@ def test_pacing_is_the_real_packet_rate() -> None:
         await asyncio.sleep(1.0)
         await emu.stop()
         elapsed = time.monotonic() - t0
-        sent = emu.stats()["sent"]
+        st = emu.stats()
+        sent = st["sent"]
         assert emu.packet_rate == pytest.approx(562.5)
-        # never faster than the device; slower only when this machine is very busy
-        assert sent <= 562.5 * elapsed + 2 and sent >= 0.6 * 562.5 * 1.0
-        await asyncio.sleep(0.05)
+        # never faster than the device
+        assert sent <= 562.5 * elapsed + 2
+        # the timeline the twin followed covers the time it ran, and every packet due on it was sent
+        # unless the twin fell more than max_backlog behind (a very busy machine) and said so
+        due = (emu._next_point - emu._stream_p0) // lk.POINTS_PER_PACKET
+        assert due >= 562.5 * 1.0 - 2
+        assert sent == due or st.get("skipped_behind", 0) > 0, st
+        await _drained(rx)
         assert rx.asm.stats()["packets"] == sent
         rx.link.close()
 
@@ -183,10 +194,12 @@ def test_two_sensors_on_different_ports_at_once() -> None:
         e3 = LakibeamEmulator(WORLD, StaticPose(15.0, 9.0), ("127.0.0.1", rx1.port), bind=("127.0.0.43", 0))
         for e in (e1, e2, e3):
             await e.start()
-        await asyncio.sleep(0.8)
+        # 10 and 8 turns: 0.8 s on an idle machine
+        await eventually(lambda: len(rx1.scans) >= 10 and len(rx2.scans) >= 8, timeout=20.0)
         for e in (e1, e2, e3):
             await e.stop()
-        await asyncio.sleep(0.05)
+        await _drained(rx1)
+        await _drained(rx2)
         assert len(rx1.scans) >= 10 and len(rx2.scans) >= 8
         assert rx1.scans[0].ranges.shape == (1440,) and rx2.scans[0].ranges.shape == (3600,)
         assert rx1.link.foreign == e3.stats()["sent"] > 0 and rx2.link.foreign == 0
@@ -207,23 +220,25 @@ def test_rest_fake_drives_the_running_twin() -> None:
         client = LakibeamHttp(*fake.address, timeout=2.0)
         loop = asyncio.get_running_loop()
         await emu.start()
-        await asyncio.sleep(0.4)
-        assert rx.asm.measured_hz == pytest.approx(25.0, rel=1e-3)
+
+        def hz_near(f: float, rel: float) -> bool:
+            hz = rx.asm.measured_hz
+            return hz is not None and abs(hz - f) <= rel * f
+
+        def half_window() -> bool:  # 180° of 360° in the newest scan
+            return bool(rx.scans) and abs(np.isfinite(rx.scans[-1].ranges).mean() - 0.5) < 0.01
+
+        assert await eventually(lambda: hz_near(25.0, 1e-3)), rx.asm.measured_hz
         await loop.run_in_executor(None, client.set_scanfreq, 10)
-        await asyncio.sleep(0.8)
-        assert emu.frequency == 10 and rx.asm.measured_hz == pytest.approx(10.0, rel=1e-2)
+        assert await eventually(lambda: emu.frequency == 10 and hz_near(10.0, 1e-2)), rx.asm.measured_hz
         await loop.run_in_executor(None, client.set_laser, False)
-        await asyncio.sleep(0.1)
-        n = emu.stats()["sent"]
+        n = await quiet(lambda: emu.stats()["sent"])
         await asyncio.sleep(0.3)
         assert emu.stats()["sent"] == n  # laser off: the stream stops
         await loop.run_in_executor(None, client.set_laser, True)
-        await asyncio.sleep(0.4)
-        assert emu.stats()["sent"] > n
+        assert await eventually(lambda: emu.stats()["sent"] > n)
         await loop.run_in_executor(None, client.set_scan_range, 90, 270)
-        await asyncio.sleep(0.5)
-        last = rx.scans[-1]
-        assert abs(np.isfinite(last.ranges).mean() - 0.5) < 0.01  # 180° of 360° now
+        assert await eventually(half_window), np.isfinite(rx.scans[-1].ranges).mean()
         await emu.stop()
         fake.close()
         rx.link.close()

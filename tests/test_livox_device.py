@@ -203,7 +203,17 @@ def test_time_type_change_is_reported_and_stamps_do_not_jump(run_dir):
     cfg = make_cfg(
         run_dir, {"mid": {"type": "livox-emulator", "device_ip": "127.0.0.73", **EPHEMERAL, "ptp_after": 1.2}}
     )
-    app, got, status = run_async(run_app(cfg, 2.5))
+    def switched(got, status):  # 2.5 s on an idle machine: the switch at 1.2 s and a second of stream after it
+        c = counters(status, "mid")
+        return (
+            c.get("time_type_changes", 0) >= 1
+            and c.get("imu_time_type_changes", 0) >= 1
+            and c.get("notice_time_type", 0) >= 1
+            and c.get("notice_imu_time_type", 0) >= 1
+            and len(got["cloud"]) >= 22
+        )
+
+    app, got, status = run_async(run_app(cfg, 20.0, until=switched))
     c = counters(status, "mid")
     assert c["time_type"] == 1 and c["time_type_changes"] == 1 and c["imu_time_type_changes"] == 1
     assert c["clock_resets"] == 1  # one new time base
@@ -242,7 +252,10 @@ def test_standby_written_on_stop(run_dir):
     async def during(app, seen):
         captured.update(seen.get("twins", {}))
 
-    run_async(run_app(cfg, 1.0, during=during))
+    def streaming(got, status):  # configured to normal mode and streaming before the stop
+        return "mid" in captured and len(got["cloud"]) >= 3
+
+    run_async(run_app(cfg, 20.0, during=during, until=streaming))
     twin = captured["mid"]
     assert twin.state.value(lc.KEY_WORK_MODE) == lc.WORK_MODE_STANDBY
     assert twin.state.value(lc.KEY_PCL_DATA_TYPE) == 1 and twin.state.value(lc.KEY_IMU_DATA_EN) == 1
@@ -316,7 +329,11 @@ def test_a_twin_streams_only_while_its_route_on_the_shared_ports_exists(run_dir,
             "b": {"type": "livox-emulator", "device_ip": "127.0.0.87", **ports, "seed": 2},
         },
     )
-    app, got, status = run_async(run_app(cfg, 0.8))
+    def both_streaming(got, status):  # 0.8 s on an idle machine
+        devices = {m.device for m in got["cloud"]}
+        return devices == {"a", "b"} and all("foreign" in counters(status, n) for n in ("a", "b"))
+
+    app, got, status = run_async(run_app(cfg, 20.0, until=both_streaming))
     assert sorted(seen) == [
         ("start", "127.0.0.86", True),
         ("start", "127.0.0.87", True),
@@ -341,7 +358,11 @@ def test_discovery_finds_the_sensor_before_configuring(run_dir):
             }
         },
     )
-    app, got, status = run_async(run_app(cfg, 1.2))
+    def configured(got, status):  # 1.2 s on an idle machine
+        d = status["devices"]["mid"]
+        return "sn 47MDLEMU0000001" in d["detail"] and d["counters"].get("configures", 0) >= 1 and len(got["cloud"]) >= 5
+
+    app, got, status = run_async(run_app(cfg, 20.0, until=configured))
     d = status["devices"]["mid"]
     assert "sn 47MDLEMU0000001" in d["detail"] and d["counters"]["configures"] == 1
     assert len(got["cloud"]) >= 5
@@ -363,7 +384,11 @@ def test_configuration_failure_is_reported_and_data_path_stays_up(run_dir):
             }
         },
     )
-    app, got, status = run_async(run_app(cfg, 1.2))
+    def gave_up(got, status):  # 1.2 s on an idle machine
+        d = status["devices"]["ghost"]
+        return d["counters"].get("configure_failures", 0) >= 1 and "no ACK after 2 attempt(s)" in d["detail"]
+
+    app, got, status = run_async(run_app(cfg, 20.0, until=gave_up))
     d = status["devices"]["ghost"]
     assert d["counters"]["configure_failures"] >= 1 and d["counters"]["control_timeouts"] >= 1
     assert "control: parameter config to 127.0.0.99: no ACK after 2 attempt(s)" in d["detail"]
@@ -389,7 +414,14 @@ def test_reconfigures_after_silence(run_dir):
             state["t"] = time.monotonic()
             state["twin"] = twin
 
-    app, got, status = run_async(run_app(cfg, 3.0, during=during))
+    def flowing_again(got, status):  # 3 s on an idle machine
+        c = counters(status, "mid")
+        clouds = [m for m in got["cloud"] if isinstance(m, PointCloud)]
+        return (
+            "t" in state and c.get("reconfigures", 0) >= 1 and bool(clouds) and clouds[-1].recv > state["t"] + 0.6
+        )
+
+    app, got, status = run_async(run_app(cfg, 20.0, during=during, until=flowing_again))
     c = counters(status, "mid")
     assert c["reconfigures"] >= 1 and c["configures"] >= 2
     last = [m for m in got["cloud"] if isinstance(m, PointCloud)][-1]
