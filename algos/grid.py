@@ -396,7 +396,7 @@ class OccupancyGrid:
     metres of travel, independent of the map's size). Export first writes the window back.
 
     Typical use: ``grid.integrate(pose, ranges, angles, origin=scan.origin, stamp=scan.stamp)`` per
-    scan, then :meth:`classify` (or :mod:`runtime.mapfiles`) to save it.
+    scan, then :meth:`classify` (or :mod:`runtime.mapsave`) to save it.
     """
 
     def __init__(self, params: Optional[GridParams] = None) -> None:

@@ -56,7 +56,7 @@ def _feeder_for(app: Any, name: str) -> Optional[Callable[[bytes, float, str], N
 
 
 def recording_records(path: Path) -> Tuple[Iterator[Record], Any]:
-    from runtime.recording import open_recording
+    from drivers.formats.recording import open_recording
 
     rec = open_recording(path)
 
@@ -69,7 +69,7 @@ def recording_records(path: Path) -> Tuple[Iterator[Record], Any]:
 
 def pcap_records(path: Path, cfg: ScoutConfig, counters: Dict[str, int]) -> Iterator[Record]:
     """Datagrams of a capture, each given to the UDP device it was addressed to."""
-    from runtime.pcap import read_udp
+    from drivers.formats.pcap import read_udp
 
     routes: List[Tuple[int, str, str]] = []
     for name, d in cfg.enabled_devices().items():
@@ -203,8 +203,8 @@ def replay_file(path: Path, cfg: Optional[ScoutConfig], out: Path, realtime: boo
     """``scout replay`` for a Scout recording or a pcap; blocking; returns the summary."""
     from runtime import log as logsetup
     from runtime import loop as loopmod
-    from runtime.pcap import is_capture
-    from runtime.recording import is_recording
+    from drivers.formats.pcap import is_capture
+    from drivers.formats.recording import is_recording
 
     counters: Dict[str, int] = {}
     with tempfile.TemporaryDirectory(prefix="scout-replay-") as tmp:

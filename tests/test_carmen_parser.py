@@ -1,4 +1,4 @@
-"""CARMEN log reader (runtime/carmen.py): real lines of the shared logs, both laser record types,
+"""CARMEN log reader (drivers/formats/carmen.py, carmen_replay.py): real lines of the shared logs, both laser record types,
 compression, bad lines counted and skipped, fuzzed input."""
 
 from __future__ import annotations
@@ -15,18 +15,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from runtime.carmen import (
+from drivers.formats.carmen import (
     CarmenParser,
-    CarmenReplay,
     LaserRecord,
     OdomRecord,
     ParamRecord,
     iter_records,
     open_text,
     read_log,
-    record_to_scan,
     sniff,
 )
+from drivers.formats.carmen_replay import CarmenReplay, record_to_scan
 
 
 def _first_lines(path: Path, kinds: List[str], per_kind: int = 2) -> List[str]:

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from algos.metrics import relation_metric, relations_within
-from runtime.carmen import open_text
+from drivers.formats.carmen import open_text
 from runtime.cli import main as cli
 from runtime.commands.eval import load_relations, load_tum
 

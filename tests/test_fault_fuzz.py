@@ -107,7 +107,7 @@ _tokens = st.one_of(
 @FUZZ
 @given(st.lists(st.tuples(_kinds, st.lists(_tokens, max_size=40)), max_size=8), st.sampled_from(["n-1", "n"]))
 def test_carmen_parser_any_line_is_a_record_or_counted(lines: Any, step: str) -> None:
-    from runtime.carmen import CarmenParser
+    from drivers.formats.carmen import CarmenParser
 
     p = CarmenParser(flaser_step=step)
     for i, (kind, toks) in enumerate(lines):
@@ -120,7 +120,7 @@ def test_carmen_parser_any_line_is_a_record_or_counted(lines: Any, step: str) ->
 @FUZZ
 @given(st.text(max_size=200))
 def test_carmen_parser_arbitrary_text_never_raises(line: str) -> None:
-    from runtime.carmen import CarmenParser
+    from drivers.formats.carmen import CarmenParser
 
     CarmenParser().feed(line, 1)
 
@@ -130,7 +130,7 @@ def test_carmen_parser_arbitrary_text_never_raises(line: str) -> None:
 
 def _recording(tmp: Path) -> bytes:
     from runtime.messages import RawInput
-    from runtime.recording import RecordingWriter
+    from drivers.formats.recording import RecordingWriter
 
     path = tmp / "r.scoutrec"
     with RecordingWriter(path, {"config": "", "devices": {"imu": "wt61c"}}, chunk_bytes=256, fsync=False) as w:
@@ -143,7 +143,7 @@ def _recording(tmp: Path) -> bytes:
 @FUZZ
 @given(data=st.data())
 def test_recording_reader_any_damage_reads_a_clean_prefix(tmp_path_factory: Any, data: Any) -> None:
-    from runtime.recording import RecordingError, open_recording
+    from drivers.formats.recording import RecordingError, open_recording
 
     tmp = tmp_path_factory.mktemp("rec")
     good = _recording(tmp)
@@ -168,7 +168,7 @@ def test_recording_reader_any_damage_reads_a_clean_prefix(tmp_path_factory: Any,
 @FUZZ
 @given(st.binary(max_size=300))
 def test_recording_reader_arbitrary_file_is_refused_or_read(tmp_path_factory: Any, blob: bytes) -> None:
-    from runtime.recording import MAGIC, RecordingError, open_recording
+    from drivers.formats.recording import MAGIC, RecordingError, open_recording
 
     p = tmp_path_factory.mktemp("rec") / "x.scoutrec"
     for content in (blob, MAGIC + blob):

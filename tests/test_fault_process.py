@@ -8,7 +8,7 @@
 
 The service maps live data from the WT61C and Lakibeam1 twins (emulator device types). To land a signal
 inside a save deterministically, its storage is made slow: the child process is ``scout run`` with the
-map writer's fsync indirection (``runtime.mapfiles._fsync``, the hook the map-file tests inject
+map writer's fsync indirection (``drivers.formats.atomic._fsync``, the hook the map-file tests inject
 failures through) sleeping before each real fsync, as on a slow SD card.
 """
 
@@ -32,14 +32,14 @@ from tests.test_mapfiles_format import nav2_load
 
 BOOT = r"""
 import sys, time
-from runtime import mapfiles
+from drivers.formats import atomic
 delay = float(sys.argv[2])
 if delay > 0:
-    real = mapfiles._fsync
+    real = atomic._fsync
     def slow_fsync(fd):  # slow storage: every fsync takes `delay` s longer
         time.sleep(delay)
         real(fd)
-    mapfiles._fsync = slow_fsync
+    atomic._fsync = slow_fsync
 from runtime.cli import main
 sys.exit(main(["run", "--config", sys.argv[1]]))
 """

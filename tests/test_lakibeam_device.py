@@ -26,7 +26,7 @@ from runtime.devices import lakibeam as dev
 from runtime.devices.base import DeviceContext
 from runtime.emulators.lakibeam import LakibeamEmulator, StaticPose
 from runtime.messages import LaserScan, MappingEvent
-from runtime.pcap import LINKTYPE_LINUX_SLL, PcapngWriter, PcapWriter
+from drivers.formats.pcap import LINKTYPE_LINUX_SLL, PcapngWriter, PcapWriter
 from runtime.sim.world import World
 from tests.conftest import REPO, run_async
 from tests.test_lakibeam_codec import _accounted

@@ -416,7 +416,7 @@ def capture_packets() -> Tuple[List[bytes], List[bytes]]:
 
 
 def write_pcap(path: Path, pts: List[bytes], imu: List[bytes]) -> None:
-    from runtime.pcap import PcapWriter
+    from drivers.formats.pcap import PcapWriter
 
     with PcapWriter(str(path)) as w:
         t = 1000.0
@@ -463,7 +463,7 @@ def test_decode_pcap_per_packet(tmp_path, capsys):
 def test_decode_pcap_frames_and_source_filter(tmp_path, capsys):
     pts, imu = capture_packets()
     path = tmp_path / "mid360.pcapng"
-    from runtime.pcap import PcapngWriter
+    from drivers.formats.pcap import PcapngWriter
 
     with PcapngWriter(str(path)) as w:
         for i, p in enumerate(pts):

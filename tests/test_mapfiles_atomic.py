@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from algos.grid import GridParams, OccupancyGrid
-from runtime import mapfiles
+from drivers.formats import atomic
+from runtime import mapsave
 from tests.test_mapfiles_format import nav2_load, parse_yaml_subset
 
 
@@ -32,10 +33,10 @@ def versioned_grid(v: int, res: float = 0.1, beams: int = 90) -> OccupancyGrid:
     return g
 
 
-def save_version(folder: Path, v: int, res: float = 0.1, beams: int = 90) -> mapfiles.SaveResult:
+def save_version(folder: Path, v: int, res: float = 0.1, beams: int = 90) -> mapsave.SaveResult:
     traj = np.array([[float(v), 0.0, 0.0, 0.0], [float(v) + 1, 0.1, 0.0, 0.0]])
     meta = {"version": v, "res": res, "beams": beams}
-    return mapfiles.save_session(folder, versioned_grid(v, res, beams), traj, meta)
+    return mapsave.save_session(folder, versioned_grid(v, res, beams), traj, meta)
 
 
 def check_consistent(folder: Path) -> int:
@@ -77,7 +78,7 @@ def _snapshot(folder: Path):
 def test_failed_save_keeps_previous_files_and_says_why(tmp_path, monkeypatch, where, err, reason):
     save_version(tmp_path, 1)
     before = _snapshot(tmp_path)
-    real = getattr(mapfiles, where)
+    real = getattr(atomic, where)
     calls = {"n": 0}
 
     def failing(*a, **k):
@@ -86,12 +87,12 @@ def test_failed_save_keeps_previous_files_and_says_why(tmp_path, monkeypatch, wh
             raise OSError(err, os.strerror(err))
         return real(*a, **k)
 
-    monkeypatch.setattr(mapfiles, where, failing)
-    with pytest.raises(mapfiles.MapSaveError) as ei:
+    monkeypatch.setattr(atomic, where, failing)
+    with pytest.raises(atomic.MapSaveError) as ei:
         save_version(tmp_path, 2)
     assert ei.value.reason == reason and ei.value.errno == err
     assert str(tmp_path) in ei.value.path
-    monkeypatch.setattr(mapfiles, where, real)
+    monkeypatch.setattr(atomic, where, real)
     assert _snapshot(tmp_path) == before  # nothing changed, nothing left behind
     assert check_consistent(tmp_path) == 1
 
@@ -99,7 +100,7 @@ def test_failed_save_keeps_previous_files_and_says_why(tmp_path, monkeypatch, wh
 def test_disk_full_on_a_partial_write(tmp_path, monkeypatch):
     """os.write that accepts part of a buffer, then ENOSPC: the short file must not replace anything."""
     save_version(tmp_path, 3)
-    real = mapfiles._write
+    real = atomic._write
 
     def short(fd, data):
         if len(data) > 100:
@@ -107,17 +108,17 @@ def test_disk_full_on_a_partial_write(tmp_path, monkeypatch):
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(fd, data)
 
-    monkeypatch.setattr(mapfiles, "_write", short)
-    with pytest.raises(mapfiles.MapSaveError, match="no space left"):
+    monkeypatch.setattr(atomic, "_write", short)
+    with pytest.raises(atomic.MapSaveError, match="no space left"):
         save_version(tmp_path, 4)
-    monkeypatch.setattr(mapfiles, "_write", real)
+    monkeypatch.setattr(atomic, "_write", real)
     assert leftovers(tmp_path) == []
     assert check_consistent(tmp_path) == 3
 
 
 def test_failure_after_the_commit_point_is_finished_by_recover(tmp_path, monkeypatch):
     save_version(tmp_path, 5)
-    real = mapfiles._replace
+    real = atomic._replace
     state = {"n": 0}
 
     def dies(src, dst):
@@ -127,12 +128,12 @@ def test_failure_after_the_commit_point_is_finished_by_recover(tmp_path, monkeyp
             raise OSError(errno.EIO, "I/O error")
         return real(src, dst)
 
-    monkeypatch.setattr(mapfiles, "_replace", dies)
-    with pytest.raises(mapfiles.MapSaveError):
+    monkeypatch.setattr(atomic, "_replace", dies)
+    with pytest.raises(atomic.MapSaveError):
         save_version(tmp_path, 6)
-    monkeypatch.setattr(mapfiles, "_replace", real)
-    assert mapfiles.JOURNAL in leftovers(tmp_path)
-    done = mapfiles.recover(tmp_path)
+    monkeypatch.setattr(atomic, "_replace", real)
+    assert atomic.JOURNAL in leftovers(tmp_path)
+    done = atomic.recover(tmp_path)
     assert done and "completed" in done[0]
     assert leftovers(tmp_path) == []
     assert check_consistent(tmp_path) == 6
@@ -142,19 +143,19 @@ def test_recover_rolls_back_a_save_that_died_before_its_commit_point(tmp_path):
     save_version(tmp_path, 7)
     (tmp_path / ".map.pgm.new").write_bytes(b"P5\n1 1\n255\n\x00")  # staged, no journal
     (tmp_path / ".map.yaml.tmp.123.456").write_bytes(b"half")
-    done = mapfiles.recover(tmp_path)
+    done = atomic.recover(tmp_path)
     assert len(done) == 2 and leftovers(tmp_path) == []
     assert check_consistent(tmp_path) == 7
 
 
 def test_atomic_write_replaces_or_keeps(tmp_path, monkeypatch):
     p = tmp_path / "f.txt"
-    mapfiles.atomic_write(p, b"one")
-    mapfiles.atomic_write(p, b"two")
+    atomic.atomic_write(p, b"one")
+    atomic.atomic_write(p, b"two")
     assert p.read_bytes() == b"two"
-    monkeypatch.setattr(mapfiles, "_fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "x")))
-    with pytest.raises(mapfiles.MapSaveError):
-        mapfiles.atomic_write(p, b"three")
+    monkeypatch.setattr(atomic, "_fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "x")))
+    with pytest.raises(atomic.MapSaveError):
+        atomic.atomic_write(p, b"three")
     assert p.read_bytes() == b"two" and sorted(x.name for x in tmp_path.iterdir()) == ["f.txt"]
 
 
@@ -162,24 +163,24 @@ def test_latest_link_and_session_folder_names(tmp_path):
     import datetime as dt
 
     when = dt.datetime(2026, 12, 12, 10, 3, 22)
-    a = mapfiles.new_session_folder(tmp_path, when)
-    b = mapfiles.new_session_folder(tmp_path, when)
+    a = atomic.new_session_folder(tmp_path, when)
+    b = atomic.new_session_folder(tmp_path, when)
     assert a.name == "2026-12-12T10-03-22" and b.name == "2026-12-12T10-03-22-2"
     latest = tmp_path / "latest"
     assert latest.is_symlink() and os.readlink(latest) == b.name
-    mapfiles.point_latest(tmp_path, a)
+    atomic.point_latest(tmp_path, a)
     assert os.readlink(latest) == a.name
-    assert [p.name for p in mapfiles.session_folders(tmp_path)] == [a.name, b.name]
-    mapfiles.point_latest(tmp_path, None)
+    assert [p.name for p in atomic.session_folders(tmp_path)] == [a.name, b.name]
+    atomic.point_latest(tmp_path, None)
     assert not latest.exists() and not latest.is_symlink()
 
 
 def test_check_writable(tmp_path, monkeypatch):
-    assert mapfiles.check_writable(tmp_path / "new" / "dir") is None
-    real = mapfiles._open
-    monkeypatch.setattr(mapfiles, "_open", lambda *a, **k: (_ for _ in ()).throw(OSError(errno.EROFS, "ro")))
-    assert "read-only file system" in mapfiles.check_writable(tmp_path)
-    monkeypatch.setattr(mapfiles, "_open", real)
+    assert atomic.check_writable(tmp_path / "new" / "dir") is None
+    real = atomic._open
+    monkeypatch.setattr(atomic, "_open", lambda *a, **k: (_ for _ in ()).throw(OSError(errno.EROFS, "ro")))
+    assert "read-only file system" in atomic.check_writable(tmp_path)
+    monkeypatch.setattr(atomic, "_open", real)
 
 
 # -- real file systems (when this machine lets the tests mount) ---------------------------------------
@@ -204,12 +205,12 @@ def test_real_tiny_file_system_fills_up(tmp_path):
     try:
         save_version(mnt, 1, res=0.1)  # small: fits
         before = _snapshot(mnt)
-        with pytest.raises(mapfiles.MapSaveError) as ei:
+        with pytest.raises(atomic.MapSaveError) as ei:
             save_version(mnt, 2, res=0.005, beams=720)  # 2,000 x 2,000 px: does not fit
         assert ei.value.reason == "no space left on device"
         assert _snapshot(mnt) == before
         assert check_consistent(mnt) == 1
-        assert mapfiles.check_writable(mnt) is None  # the small probe still fits
+        assert atomic.check_writable(mnt) is None  # the small probe still fits
     finally:
         _umount(mnt)
 
@@ -223,10 +224,10 @@ def test_real_read_only_file_system(tmp_path):
         r = subprocess.run(["mount", "-o", "remount,ro", str(mnt)], capture_output=True)
         if r.returncode != 0:
             pytest.skip("cannot remount read-only here")
-        with pytest.raises(mapfiles.MapSaveError) as ei:
+        with pytest.raises(atomic.MapSaveError) as ei:
             save_version(mnt, 2)
         assert ei.value.reason == "read-only file system"
-        assert "read-only file system" in mapfiles.check_writable(mnt)
+        assert "read-only file system" in atomic.check_writable(mnt)
         assert check_consistent(mnt) == 1
     finally:
         _umount(mnt)
@@ -252,7 +253,7 @@ def test_real_permission_denied(tmp_path):
             try:
                 save_version(folder, 2)
                 msg = "saved"
-            except mapfiles.MapSaveError as e:
+            except atomic.MapSaveError as e:
                 msg = e.reason
             os.write(wr, msg.encode())
         finally:
@@ -301,7 +302,7 @@ def _kill_rounds(tmp_path: Path, rounds: int) -> dict:
             parse((folder / name).read_text())
         if leftovers(folder):
             stats["interrupted"] += 1
-        mapfiles.recover(folder)  # what the service does at start-up and before each save
+        atomic.recover(folder)  # what the service does at start-up and before each save
         assert leftovers(folder) == []
         stats["versions"].add(check_consistent(folder))
     return stats

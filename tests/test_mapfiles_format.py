@@ -2,7 +2,7 @@
 
 The loader below is written from nav2_map_server's documented behaviour (ros-navigation/navigation2:
 nav2_map_server/src/map_io.cpp, ``loadMapYaml`` and ``loadMapFromFile``), independently of
-runtime.mapfiles:
+drivers.formats (nav2map, png, preview, tum) and runtime.mapsave:
 
 * yaml: ``image`` (relative to the yaml's folder), ``resolution``, ``origin`` (exactly 3 numbers),
   ``free_thresh``, ``occupied_thresh``, ``negate`` (int, or bool) are required; ``mode`` defaults to
@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 
 from algos.grid import GridParams, OccupancyGrid
-from runtime import mapfiles
+from drivers.formats import nav2map, png, preview, tum
+from runtime import mapsave
 
 # -- an independent Nav2-style loader --------------------------------------------------------------
 
@@ -137,7 +138,7 @@ def known_grid():
 
 def test_nav2_loader_rules_on_a_known_layout(tmp_path):
     g = known_grid()
-    res = mapfiles.save_session(tmp_path, g, np.array([[0.0, 1.05, 2.05, 0.0]]), {})
+    res = mapsave.save_session(tmp_path, g, np.array([[0.0, 1.05, 2.05, 0.0]]), {})
     m = nav2_load(tmp_path / "map.yaml")
     doc = parse_yaml_subset((tmp_path / "map.yaml").read_text())
     # The keys map_server's saver writes, in its order, with trinary mode and no negation.
@@ -170,7 +171,7 @@ def test_nav2_loader_rules_on_a_known_layout(tmp_path):
 
 def test_trinary_pixels_load_back_as_their_class(tmp_path):
     g = known_grid()
-    mapfiles.save_session(tmp_path, g, np.zeros((0, 4)), {})
+    mapsave.save_session(tmp_path, g, np.zeros((0, 4)), {})
     pix, maxval = read_pgm((tmp_path / "map.pgm").read_bytes())
     assert maxval == 255 and set(np.unique(pix).tolist()) == {0, 205, 254}
     occ = 1.0 - np.array([0, 254, 205]) / 255.0
@@ -184,15 +185,15 @@ def test_trinary_pixels_load_back_as_their_class(tmp_path):
 
 def test_pgm_bytes():
     img = np.array([[0, 254, 205], [205, 0, 254]], dtype=np.uint8)
-    data = mapfiles.encode_pgm(img, "CREATOR: test 0.050 m/pix")
+    data = nav2map.encode_pgm(img, "CREATOR: test 0.050 m/pix")
     assert data == b"P5\n# CREATOR: test 0.050 m/pix\n3 2\n255\n" + bytes([0, 254, 205, 205, 0, 254])
-    assert mapfiles.encode_pgm(img) == b"P5\n3 2\n255\n" + img.tobytes()
+    assert nav2map.encode_pgm(img) == b"P5\n3 2\n255\n" + img.tobytes()
     with pytest.raises(ValueError):
-        mapfiles.encode_pgm(np.zeros((0, 3), np.uint8))
+        nav2map.encode_pgm(np.zeros((0, 3), np.uint8))
 
 
 def test_yaml_bytes():
-    y = mapfiles.encode_map_yaml("map.pgm", 0.05, (-12.35, -8.200000000000001, 0.0))
+    y = nav2map.encode_map_yaml("map.pgm", 0.05, (-12.35, -8.200000000000001, 0.0))
     assert y == (
         b"image: map.pgm\nmode: trinary\nresolution: 0.05\norigin: [-12.35, -8.2, 0.0]\n"
         b"negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
@@ -217,30 +218,30 @@ def _png_chunks(data: bytes):
 
 def test_png_indexed_bytes():
     idx = np.array([[0, 1, 2], [3, 4, 5]], dtype=np.uint8)
-    data = mapfiles.encode_png(idx, mapfiles.PREVIEW_PALETTE)
+    data = png.encode_png(idx, preview.PREVIEW_PALETTE)
     chunks = _png_chunks(data)
     assert [k for k, _ in chunks] == [b"IHDR", b"PLTE", b"IDAT", b"IEND"]
     assert chunks[0][1] == struct.pack(">IIBBBBB", 3, 2, 8, 3, 0, 0, 0)
-    assert chunks[1][1] == mapfiles.PREVIEW_PALETTE.tobytes()
+    assert chunks[1][1] == preview.PREVIEW_PALETTE.tobytes()
     assert zlib.decompress(chunks[2][1]) == bytes([0, 0, 1, 2, 0, 3, 4, 5])
     assert chunks[3][1] == b""
 
 
 def test_png_grey_and_rgb_bytes():
     grey = np.array([[7, 9]], dtype=np.uint8)
-    ch = _png_chunks(mapfiles.encode_png(grey))
+    ch = _png_chunks(png.encode_png(grey))
     assert ch[0][1][8:10] == bytes([8, 0]) and zlib.decompress(ch[1][1]) == b"\x00\x07\x09"
     rgb = np.array([[[1, 2, 3], [4, 5, 6]]], dtype=np.uint8)
-    ch = _png_chunks(mapfiles.encode_png(rgb))
+    ch = _png_chunks(png.encode_png(rgb))
     assert ch[0][1][8:10] == bytes([8, 2]) and zlib.decompress(ch[1][1]) == b"\x00" + bytes(range(1, 7))
     with pytest.raises(ValueError):
-        mapfiles.encode_png(np.array([[9]], np.uint8), mapfiles.PREVIEW_PALETTE)  # index out of palette
+        png.encode_png(np.array([[9]], np.uint8), preview.PREVIEW_PALETTE)  # index out of palette
 
 
 def test_preview_png_shows_map_and_trajectory(tmp_path):
     g = known_grid()
     traj = np.array([[0.0, 1.05, 2.05, 0.0], [1.0, 2.05, 2.05, 0.0]])
-    mapfiles.save_session(tmp_path, g, traj, {})
+    mapsave.save_session(tmp_path, g, traj, {})
     chunks = dict(_png_chunks((tmp_path / "map.png").read_bytes()))
     w, h = struct.unpack(">II", chunks[b"IHDR"][:8])
     rows = np.frombuffer(zlib.decompress(chunks[b"IDAT"]), np.uint8).reshape(h, w + 1)
@@ -249,33 +250,33 @@ def test_preview_png_shows_map_and_trajectory(tmp_path):
     pgm, _ = read_pgm((tmp_path / "map.pgm").read_bytes())
     assert img.shape == pgm.shape
     # Outside the drawn path the preview is the map, in palette indices.
-    lut = {0: mapfiles.PREVIEW_OCCUPIED, 254: mapfiles.PREVIEW_FREE, 205: mapfiles.PREVIEW_UNKNOWN}
-    untouched = ~np.isin(img, [mapfiles.PREVIEW_PATH, mapfiles.PREVIEW_START, mapfiles.PREVIEW_END])
+    lut = {0: preview.PREVIEW_OCCUPIED, 254: preview.PREVIEW_FREE, 205: preview.PREVIEW_UNKNOWN}
+    untouched = ~np.isin(img, [preview.PREVIEW_PATH, preview.PREVIEW_START, preview.PREVIEW_END])
     expect = np.vectorize(lut.get)(pgm)
     assert np.array_equal(img[untouched], expect[untouched])
     # The path runs along the row of y = 2.05 (image row counted from the top).
     m = parse_yaml_subset((tmp_path / "map.yaml").read_text())
     row = h - 1 - math.floor((2.05 - m["origin"][1]) / m["resolution"])
-    assert (img[row] == mapfiles.PREVIEW_PATH).sum() >= 5
-    assert (img == mapfiles.PREVIEW_START).any() and (img == mapfiles.PREVIEW_END).any()
+    assert (img[row] == preview.PREVIEW_PATH).sum() >= 5
+    assert (img == preview.PREVIEW_START).any() and (img == preview.PREVIEW_END).any()
 
 
 def test_tum_bytes():
-    data = mapfiles.encode_tum(np.array([[12.5, 1.0, -2.0, math.pi / 2]]))
+    data = tum.encode_tum(np.array([[12.5, 1.0, -2.0, math.pi / 2]]))
     lines = data.decode().splitlines()
     assert lines[0].startswith("#")
     f = lines[1].split()
     assert f[0] == "12.500000" and len(f) == 8
     assert [float(v) for v in f[1:4]] == [1.0, -2.0, 0.0]
     assert float(f[6]) == pytest.approx(math.sin(math.pi / 4)) and float(f[7]) == pytest.approx(math.cos(math.pi / 4))
-    assert mapfiles.encode_tum([]) == b"# timestamp x y z qx qy qz qw\n"
+    assert tum.encode_tum([]) == b"# timestamp x y z qx qy qz qw\n"
 
 
 def test_session_json_and_files(tmp_path):
     import json
 
     g = known_grid()
-    res = mapfiles.save_session(tmp_path, g, np.array([[1.0, 0, 0, 0]]), {"note": "x", "bad": float("inf")})
+    res = mapsave.save_session(tmp_path, g, np.array([[1.0, 0, 0, 0]]), {"note": "x", "bad": float("inf")})
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == ["map.pgm", "map.png", "map.yaml", "session.json", "trajectory.tum"]
     info = json.loads((tmp_path / "session.json").read_text())

@@ -15,7 +15,8 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 import pytest
 
-from runtime import config, mapfiles
+from drivers.formats import atomic
+from runtime import config
 from runtime.app import App
 from runtime.control import CommandError
 from runtime.messages import LaserScan, MappingEvent, Odometry
@@ -292,19 +293,19 @@ def test_save_failure_keeps_the_previous_files_and_is_reported(tmp_path, monkeyp
         await app.control.call("map.save", {})
         folder = Path(r["folder"])
         before = {p.name: p.read_bytes() for p in folder.iterdir()}
-        real = mapfiles._write
+        real = atomic._write
 
         def full(fd, data):
             raise OSError(errno.ENOSPC, "No space left on device")
 
-        monkeypatch.setattr(mapfiles, "_write", full)
+        monkeypatch.setattr(atomic, "_write", full)
         await walk(app, 8, start=8)
         await settle(app)
         with pytest.raises(CommandError, match="no space left on device"):
             await app.control.call("map.save", {})
         st = await app.control.call("map.status", {})
         after = {p.name: p.read_bytes() for p in folder.iterdir()}
-        monkeypatch.setattr(mapfiles, "_write", real)
+        monkeypatch.setattr(atomic, "_write", real)
         ok = await app.control.call("map.stop", {})
         return before, after, st, ok, [(e.event, e.error) for e in events_of(app)]
 
@@ -384,7 +385,7 @@ def test_autostart(tmp_path):
 
     st, _ = run_async(with_app(make_cfg(tmp_path, autostart=True), script))
     assert st == "mapping"
-    folders = mapfiles.session_folders(tmp_path / "maps")
+    folders = atomic.session_folders(tmp_path / "maps")
     assert len(folders) == 1 and (folders[0] / "map.yaml").exists()  # saved at shutdown
 
 

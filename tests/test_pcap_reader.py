@@ -1,4 +1,4 @@
-"""runtime.pcap: captures written by the test in every supported format and link type, read back."""
+"""drivers.formats.pcap: captures written by the test in every supported format and link type, read back."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as hst
 
-from runtime import pcap
-from runtime.pcap import (
+from drivers.formats import pcap
+from drivers.formats.pcap import (
     LINKTYPE_ETHERNET,
     LINKTYPE_IPV4,
     LINKTYPE_LINUX_SLL,

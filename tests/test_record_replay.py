@@ -23,7 +23,7 @@ from runtime import config as config_mod
 from runtime import replay_live as rl
 from runtime.commands.demo import tap_topic
 from runtime.messages import Odometry
-from runtime.recording import open_recording
+from drivers.formats.recording import open_recording
 from tests.conftest import run_async
 
 LIVE_S = 4.0

@@ -7,7 +7,7 @@ import random
 import pytest
 
 from runtime.messages import RawInput
-from runtime.recording import RecordingError, RecordingWriter, open_recording
+from drivers.formats.recording import RecordingError, RecordingWriter, open_recording
 
 
 def _records(n):

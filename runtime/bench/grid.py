@@ -5,7 +5,7 @@
    one that first grew to 200 m x 200 m. The update cost must not depend on the map's size: the
    median time per scan of the two must agree within ±20 %. Both 1440-beam (Lakibeam at 0.25°) and
    360-beam scans are measured.
-2. **Saving** a 200 m x 200 m map at 0.05 m (16 M cells): ``mapfiles.save_session`` into a temp folder
+2. **Saving** a 200 m x 200 m map at 0.05 m (16 M cells): ``mapsave.save_session`` into a temp folder
    (classification, map.pgm, map.yaml, map.png with a trajectory, trajectory.tum, session.json, every
    file fsynced), the median of ``--repeat`` runs; target < 1 s here. The save runs on a worker thread
    while the event loop runs a 5 ms timer, whose lateness is the loop stall a save causes (budget:
@@ -29,7 +29,7 @@ from typing import Any, Dict, List, Tuple
 import numpy as np
 
 from algos.grid import GridParams, OccupancyGrid
-from runtime import mapfiles
+from runtime import mapsave
 
 NAME = "grid"
 BUDGET = (
@@ -136,12 +136,12 @@ def _flatness(args: argparse.Namespace) -> Dict[str, Any]:
     return out
 
 
-async def _save_with_probe(folder: Path, grid: OccupancyGrid, traj: np.ndarray) -> Tuple[mapfiles.SaveResult, List[float]]:
+async def _save_with_probe(folder: Path, grid: OccupancyGrid, traj: np.ndarray) -> Tuple[mapsave.SaveResult, List[float]]:
     loop = asyncio.get_running_loop()
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     lags: List[float] = []
     period = 0.005
-    fut = loop.run_in_executor(pool, lambda: mapfiles.save_session(folder, grid, traj, {"bench": True}))
+    fut = loop.run_in_executor(pool, lambda: mapsave.save_session(folder, grid, traj, {"bench": True}))
     due = time.monotonic() + period
     while not fut.done():
         await asyncio.sleep(max(0.0, due - time.monotonic()))

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     from algos.icp import Matcher, Reference, scan_points
     from algos.metrics import relation_metric
     from runtime import config as config_mod
-    from runtime.carmen import read_log
+    from drivers.formats.carmen import read_log
     from runtime.commands.eval import load_relations
     from runtime.pipeline2d import icp_params
     from runtime.settings.sections import ScoutConfig

@@ -6,7 +6,7 @@ matching against beam count — stated as the growth exponent measured.
   returns, a furnished room around each pose: :func:`runtime.bench.grid.room_scan`) are integrated at
   the map's far corner. Median ms per scan per size, and the exponent ``b`` of ``t ∝ area^b`` fitted in
   log-log: 0 means the update does not depend on the map's size (the active-window design).
-* **Save vs map size.** ``mapfiles.save_session`` (classification, map.pgm, map.yaml, map.png with a
+* **Save vs map size.** ``mapsave.save_session`` (classification, map.pgm, map.yaml, map.png with a
   trajectory, trajectory.tum, session.json, all fsynced and committed atomically) of each grown grid,
   the median of ``--repeat``; exponent of ``t ∝ cells^b`` (1 = linear in the map's cells).
 * **Scan matching vs beams.** :class:`algos.icp.Matcher` with the ``[odometry]`` defaults on scans
@@ -75,7 +75,7 @@ def _grow(grid: Any, size: float) -> None:
 
 def grid_scaling(sizes: List[float], scans: int, repeat: int, resolution: float, folder: Any) -> Dict[str, Any]:
     from algos.grid import GridParams, OccupancyGrid
-    from runtime import mapfiles
+    from runtime import mapsave
     from runtime.bench.grid import room_scan
 
     full = np.radians(np.linspace(-180.0, 180.0, 1440, endpoint=False))
@@ -116,7 +116,7 @@ def grid_scaling(sizes: List[float], scans: int, repeat: int, resolution: float,
             for j, (size, g) in enumerate(zip(sizes, grids)):
                 traj = np.column_stack([k * 0.1, size / 2 + size / 3 * np.cos(k / 300), size / 2 + size / 3 * np.sin(k / 200), k * 0.01])
                 c0, w0 = time.thread_time(), time.perf_counter()
-                last[j] = mapfiles.save_session(Path(d) / f"s{size:g}-{i % 2}", g, traj, {"bench": "scaling"})
+                last[j] = mapsave.save_session(Path(d) / f"s{size:g}-{i % 2}", g, traj, {"bench": "scaling"})
                 saves[j].append(time.perf_counter() - w0)
                 save_cpu[j].append(time.thread_time() - c0)
         for j, g in enumerate(grids):

@@ -2,7 +2,7 @@
 
 The pipeline is the one the odometry task runs live (:class:`runtime.pipeline2d.Pipeline2D`); only
 the source of scans differs. Input formats are pluggable: each is an :class:`InputFormat` with a
-``sniff(path)`` test and an ``open(path, cfg)`` that yields :class:`~runtime.carmen.ReplayItem` -like
+``sniff(path)`` test and an ``open(path, cfg)`` that yields :class:`~drivers.formats.carmen_replay.ReplayItem` -like
 items (``scan``, ``odom_pose``). CARMEN logs (``.clf``/``.log``, plain or compressed) are built in;
 Scout captures and pcaps plug in with :func:`register_format` once their readers exist.
 
@@ -63,12 +63,12 @@ class CarmenFormat(InputFormat):
     description = "CARMEN log (.clf/.log; plain, .bz2, .gz)"
 
     def sniff(self, path: Path) -> bool:
-        from runtime.carmen import sniff
+        from drivers.formats.carmen import sniff
 
         return sniff(path)
 
     def open(self, path: Path, cfg: ScoutConfig) -> Any:
-        from runtime.carmen import CarmenReplay
+        from drivers.formats.carmen_replay import CarmenReplay
 
         c = cfg.odometry.carmen
         src = CarmenReplay(
@@ -272,7 +272,8 @@ def replay(
 
 
 def main(args: argparse.Namespace) -> int:
-    from runtime import mapfiles
+    from drivers.formats import atomic, tum
+    from runtime import mapsave
 
     path = Path(args.input)
     if not path.is_file():
@@ -326,8 +327,8 @@ def main(args: argparse.Namespace) -> int:
         folder = run_folder(Path(args.out), _input_name(path))
         traj = np.column_stack([st, out_poses])
         if mapper is None:
-            mapfiles.atomic_write(folder / "trajectory.tum", mapfiles.encode_tum(traj))
-    except (OSError, mapfiles.MapSaveError) as e:
+            atomic.atomic_write(folder / "trajectory.tum", tum.encode_tum(traj))
+    except (OSError, atomic.MapSaveError) as e:
         print(f"scout replay: cannot write the output: {e}", file=sys.stderr)
         return 1
     pipe = res["pipeline"]
@@ -350,7 +351,7 @@ def main(args: argparse.Namespace) -> int:
         },
         "pipeline": pipe.status(),
         "config": msgspec.to_builtins(cfg),
-        "versions": mapfiles.versions(),
+        "versions": mapsave.versions(),
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
     }
     session["timings"]["write_s"] = round(time.perf_counter() - t_write, 4)
@@ -359,7 +360,7 @@ def main(args: argparse.Namespace) -> int:
             # One atomic commit of the whole folder: map.pgm/.yaml/.png, trajectory.tum, session.json.
             t_map = time.perf_counter()
             session["timings"]["map_integrate_s"] = round(map_time[0], 4)
-            saved = mapfiles.save_session(
+            saved = mapsave.save_session(
                 folder, mapper.grid, traj, _finite(session),
                 occupied_thresh=cfg.mapping.occupied_thresh, free_thresh=cfg.mapping.free_thresh,
                 png=cfg.mapping.save_png, png_level=cfg.mapping.png_compression,
@@ -367,8 +368,8 @@ def main(args: argparse.Namespace) -> int:
             session["timings"]["map_save_s"] = round(time.perf_counter() - t_map, 4)
             del saved
         else:
-            mapfiles.atomic_write(folder / "session.json", (json.dumps(_finite(session), indent=2) + "\n").encode())
-    except (OSError, mapfiles.MapSaveError) as e:
+            atomic.atomic_write(folder / "session.json", (json.dumps(_finite(session), indent=2) + "\n").encode())
+    except (OSError, atomic.MapSaveError) as e:
         print(f"scout replay: cannot write the session files: {e}", file=sys.stderr)
         return 1
     od = pipe.odometry.counters
@@ -385,8 +386,8 @@ def main(args: argparse.Namespace) -> int:
 
 def _replay_live_input(args: argparse.Namespace, path: Path) -> Optional[int]:
     """Scout recordings and pcaps replay through the live App (runtime.replay_live); None otherwise."""
-    from runtime.pcap import is_capture
-    from runtime.recording import RecordingError, is_recording
+    from drivers.formats.pcap import is_capture
+    from drivers.formats.recording import RecordingError, is_recording
 
     if not (is_recording(path) or is_capture(path)):
         return None

@@ -556,7 +556,7 @@ def _scan_json(s: LaserScan, arrays: bool) -> Dict[str, Any]:
 def _payloads(path: str, args: argparse.Namespace, summary: Dict[str, Any]) -> Any:
     """(payload, recv) from a pcap/pcapng (capture time) or a raw payload file (time from the
     packets' own µs timestamps, unwrapped: raw files have no receive times)."""
-    from runtime import pcap
+    from drivers.formats import pcap
 
     if pcap.is_capture(path):
         st = pcap.PcapStats()
@@ -637,7 +637,7 @@ def decode(args: argparse.Namespace) -> int:
     except BrokenPipeError:  # `| head`: stop quietly
         return 0
     except Exception as e:  # noqa: BLE001 - a damaged file must give a message, not a traceback
-        from runtime.pcap import PcapError
+        from drivers.formats.pcap import PcapError
 
         if isinstance(e, PcapError):
             print(f"scout decode lakibeam: {e}", file=sys.stderr)

@@ -705,7 +705,7 @@ def _points_json(xyz: np.ndarray, refl: np.ndarray, tag: np.ndarray) -> List[Lis
 
 def _iter_input(path: str, stats: Dict[str, Any]) -> Any:
     """(recv seconds, source "ip:port", payload) from a pcap/pcapng or a raw payload file."""
-    from runtime import pcap
+    from drivers.formats import pcap
 
     if pcap.is_capture(path):
         pst = pcap.PcapStats()
@@ -823,7 +823,7 @@ def decode(args: argparse.Namespace) -> int:
         print(f"scout decode livox: {e}", file=sys.stderr)
         return 1
     except Exception as e:  # pcap.PcapError and the like: a clean message, not a traceback
-        from runtime import pcap
+        from drivers.formats import pcap
 
         if isinstance(e, pcap.PcapError):
             print(f"scout decode livox: {args.input}: {e}", file=sys.stderr)

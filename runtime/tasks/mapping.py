@@ -39,7 +39,8 @@ import msgspec
 import numpy as np
 
 from algos.grid import GridParams, OccupancyGrid, RotationGate, interpolate_pose
-from runtime import mapfiles
+from drivers.formats import atomic
+from runtime import mapsave
 from runtime.aio import wait_event
 from runtime.control import CommandError
 from runtime.messages import LaserScan, MappingEvent, Odometry
@@ -211,9 +212,9 @@ class OfflineMapper:
             self._last = (x, y, yaw)
         return ok
 
-    def save(self, folder: Any, meta: Optional[Dict[str, Any]] = None) -> mapfiles.SaveResult:
+    def save(self, folder: Any, meta: Optional[Dict[str, Any]] = None) -> mapsave.SaveResult:
         s = self.settings
-        return mapfiles.save_session(
+        return mapsave.save_session(
             folder,
             self.grid,
             self.trajectory.array(),
@@ -294,12 +295,12 @@ class MappingSession:
 
     async def check_maps_dir(self) -> Optional[str]:
         """Check (and create) ``maps_dir``, recover interrupted saves; remember and report a problem."""
-        problem = await self._in_worker(mapfiles.check_writable, self.maps_dir)
+        problem = await self._in_worker(atomic.check_writable, self.maps_dir)
         if problem is None:
             try:
-                self.recovered = await self._in_worker(mapfiles.recover_all, self.maps_dir)
+                self.recovered = await self._in_worker(atomic.recover_all, self.maps_dir)
             except OSError as e:
-                problem = f"{mapfiles.describe_oserror(e)} ({self.maps_dir})"
+                problem = f"{atomic.describe_oserror(e)} ({self.maps_dir})"
         for name, done in self.recovered.items():
             for d in done:
                 log.warning("session %s: %s", name, d)
@@ -328,8 +329,8 @@ class MappingSession:
             if not resume:
                 when = _dt.datetime.now()
                 try:
-                    folder = await self._in_worker(mapfiles.new_session_folder, self.maps_dir, when)
-                except mapfiles.MapSaveError as e:
+                    folder = await self._in_worker(atomic.new_session_folder, self.maps_dir, when)
+                except atomic.MapSaveError as e:
                     self.last_error = f"cannot create a session folder: {e.reason}"
                     log.error("%s (%s)", self.last_error, e.path)
                     self._event("error", e.path, e.reason)
@@ -346,8 +347,8 @@ class MappingSession:
             else:
                 assert self.folder is not None
                 try:
-                    await self._in_worker(mapfiles.point_latest, self.maps_dir, self.folder)
-                except mapfiles.MapSaveError as e:
+                    await self._in_worker(atomic.point_latest, self.maps_dir, self.folder)
+                except atomic.MapSaveError as e:
                     log.warning("could not point latest at %s: %s", self.folder, e.reason)
             self.pairer.clear()
             self.pending.clear()
@@ -423,7 +424,7 @@ class MappingSession:
                 res = await self._in_worker(
                     _save_job, folder, self.grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression
                 )
-            except mapfiles.MapSaveError as e:
+            except atomic.MapSaveError as e:
                 self.saving -= 1
                 self.counters["save_failures"] += 1
                 self.last_error = f"save failed: {e.reason}"
@@ -652,7 +653,7 @@ class MappingSession:
             "started": self.started_wall.isoformat(timespec="seconds") if self.started_wall else None,
             "duration_s": round(end - self.started_mono, 3) if self.started_mono else None,
             "monotonic_at_start": self.started_mono,
-            "versions": mapfiles.versions(),
+            "versions": mapsave.versions(),
             "counters": dict(self.counters),
             "grid": {
                 "resolution": self.cfg.resolution,
@@ -739,8 +740,8 @@ def _save_job(
     free: float,
     png: bool,
     level: int,
-) -> mapfiles.SaveResult:
-    return mapfiles.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level)
+) -> mapsave.SaveResult:
+    return mapsave.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level)
 
 
 def _remove_session(maps_dir: Path, folder: Path) -> bool:
@@ -749,13 +750,13 @@ def _remove_session(maps_dir: Path, folder: Path) -> bool:
     if folder.is_dir() and folder.parent.resolve() == maps_dir.resolve():
         shutil.rmtree(folder, ignore_errors=True)
         removed = not folder.exists()
-    link = maps_dir / mapfiles.LATEST
+    link = maps_dir / atomic.LATEST
     try:
         target = link.resolve() if link.is_symlink() else None
         if target is None or not target.exists():
-            rest = mapfiles.session_folders(maps_dir)
-            mapfiles.point_latest(maps_dir, rest[-1] if rest else None)
-    except (OSError, mapfiles.MapSaveError) as e:
+            rest = atomic.session_folders(maps_dir)
+            atomic.point_latest(maps_dir, rest[-1] if rest else None)
+    except (OSError, atomic.MapSaveError) as e:
         log.warning("could not repoint %s: %s", link, e)
     return removed
 

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Dict, List, Optional
 from runtime import __version__
 from runtime.aio import wait_for
 from runtime.paths import expand
-from runtime.recording import RecordingWriter
+from drivers.formats.recording import RecordingWriter
 from runtime.supervisor import ORDER_SESSION, TaskSpec
 
 if TYPE_CHECKING:  # pragma: no cover
