@@ -246,9 +246,9 @@ def test_preview_png_shows_map_and_trajectory(tmp_path):
     w, h = struct.unpack(">II", chunks[b"IHDR"][:8])
     rows = np.frombuffer(zlib.decompress(chunks[b"IDAT"]), np.uint8).reshape(h, w + 1)
     assert (rows[:, 0] == 0).all()
-    img = rows[:, 1:]
     pgm, _ = read_pgm((tmp_path / "map.pgm").read_bytes())
-    assert img.shape == pgm.shape
+    img = rows[: pgm.shape[0], 1 : 1 + pgm.shape[1]]  # the map; the legend strip is below it
+    h = pgm.shape[0]
     # Outside the drawn path the preview is the map, in palette indices.
     lut = {0: preview.PREVIEW_OCCUPIED, 254: preview.PREVIEW_FREE, 205: preview.PREVIEW_UNKNOWN}
     untouched = ~np.isin(img, [preview.PREVIEW_PATH, preview.PREVIEW_START, preview.PREVIEW_END])
@@ -259,6 +259,81 @@ def test_preview_png_shows_map_and_trajectory(tmp_path):
     row = h - 1 - math.floor((2.05 - m["origin"][1]) / m["resolution"])
     assert (img[row] == preview.PREVIEW_PATH).sum() >= 5
     assert (img == preview.PREVIEW_START).any() and (img == preview.PREVIEW_END).any()
+
+
+def _preview_pixels(path: Path) -> np.ndarray:
+    chunks = dict(_png_chunks(path.read_bytes()))
+    w, h = struct.unpack(">II", chunks[b"IHDR"][:8])
+    assert chunks[b"PLTE"] == preview.PREVIEW_PALETTE.tobytes()
+    return np.frombuffer(zlib.decompress(chunks[b"IDAT"]), np.uint8).reshape(h, w + 1)[:, 1:]
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    """Longest horizontal run of True in any row."""
+    best = 0
+    for row in mask:
+        padded = np.concatenate([[0], row.astype(np.int8), [0]])
+        edges = np.flatnonzero(np.diff(padded))
+        if edges.size:
+            best = max(best, int((edges[1::2] - edges[::2]).max()))
+    return best
+
+
+def room_grid(resolution: float) -> OccupancyGrid:
+    """A round room 12 m across (walls at 6 m from the centre): a map about 12 m wide."""
+    g = OccupancyGrid(GridParams(resolution=resolution, max_range=10.0, no_return_range=0.0, tile_size=64))
+    ang = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    for _ in range(4):
+        g.integrate((0.0, 0.0, 0.0), np.full(ang.shape, 6.0), ang)
+    return g
+
+
+@pytest.mark.parametrize("resolution", [0.05, 0.1])
+def test_preview_has_a_scale_bar_and_a_legend_strip(tmp_path, resolution):
+    """map.png = the map, then a strip under it with a scale bar of a round length (here 2 m: the
+    1-2-5 length at most a quarter of the ~12 m wide map), exactly that long in map pixels, and the
+    legend's start, end and trajectory colours; the map itself is not covered."""
+    traj = np.array([[0.0, -2.0, 0.0, 0.0], [1.0, 0.0, 1.0, 0.0], [2.0, 2.0, 0.0, 0.0]])
+    mapsave.save_session(tmp_path, room_grid(resolution), traj, {})
+    pgm, _ = read_pgm((tmp_path / "map.pgm").read_bytes())
+    h, w = pgm.shape
+    assert 8.0 < w * resolution < 20.0  # so the round length is 2 m
+    img = _preview_pixels(tmp_path / "map.png")
+    assert img.shape[0] > h and img.shape[1] >= w
+    strip = img[h:]
+    # The map region is the map and the trajectory only: no ink, no strip colour on it.
+    assert not np.isin(img[:h, :w], [preview.PREVIEW_INK, preview.PREVIEW_MARGIN]).any()
+    # The bar: the longest run of ink in the strip, 2 m long in map pixels.
+    assert _longest_run(strip == preview.PREVIEW_INK) == round(2.0 / resolution)
+    # The legend: a swatch of each trajectory colour (squares for start and end, a line for the path).
+    for colour in (preview.PREVIEW_START, preview.PREVIEW_END, preview.PREVIEW_PATH):
+        assert (strip == colour).any(), colour
+    assert (strip == preview.PREVIEW_MARGIN).mean() > 0.5  # mostly background: the text is small
+    # The bar's label and the words are ink beside it, not one more bar.
+    assert (strip == preview.PREVIEW_INK).sum() > round(2.0 / resolution) * 2
+
+
+def test_scale_bar_lengths_are_round_and_fit_a_quarter_of_the_map():
+    cases = [  # (map width px, resolution) -> (metres, label, pixels)
+        ((21, 0.1), (0.5, "0.5", 5)),
+        ((240, 0.05), (2.0, "2", 40)),
+        ((1000, 0.05), (10.0, "10", 200)),
+        ((4000, 0.05), (50.0, "50", 1000)),
+        ((3, 0.05), (0.02, "0.02", 1)),
+        ((16000, 0.0125), (50.0, "50", 4000)),
+    ]
+    for (w, res), want in cases:
+        bar = preview.scale_bar(w, res)
+        assert (bar.metres, bar.label, bar.pixels) == want, (w, res)
+        assert bar.metres <= w * res / 4 + 1e-12
+
+
+def test_preview_widens_a_narrow_map_to_hold_the_legend():
+    codes = np.full((6, 4), preview.PREVIEW_FREE, np.uint8)
+    out = preview.render_preview(codes, (0.0, 0.0), 0.05, np.zeros((0, 4)))
+    assert out.shape[1] > 4 and out.shape[0] > 6
+    assert (out[:6, :4] == preview.PREVIEW_FREE).all()
+    assert (out[:6, 4:] == preview.PREVIEW_MARGIN).all()  # right of the map: the strip's colour
 
 
 def test_tum_bytes():
