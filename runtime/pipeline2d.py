@@ -29,6 +29,7 @@ from algos.deskew import deskew, deskew_constant_velocity, gyro_covers, yaw_from
 from algos.icp import IcpParams
 from algos.odometry import LaserOdometry, OdometryEstimate, OdometryParams
 from runtime.messages import LaserScan, Odometry
+from runtime.settings.convert import to_params
 from runtime.settings.deskew import DeskewSettings
 from runtime.settings.odometry import OdometrySettings
 from runtime.stats import Window
@@ -38,74 +39,13 @@ _UNOBSERVED_VAR = 1e6
 
 
 def icp_params(s: OdometrySettings) -> IcpParams:
-    """The matcher parameters of an ``[odometry]`` section."""
-    i = s.icp
-    return IcpParams(
-        max_iterations=i.max_iterations,
-        max_correspondence_dist=i.max_correspondence_dist,
-        epsilon_xy=i.epsilon_xy,
-        epsilon_theta=i.epsilon_theta,
-        outliers_max_perc=i.outliers_max_perc,
-        outliers_adaptive_order=i.outliers_adaptive_order,
-        outliers_adaptive_mult=i.outliers_adaptive_mult,
-        max_correction_xy=i.max_correction_xy,
-        max_correction_theta=i.max_correction_theta,
-        min_correspondences=i.min_correspondences,
-        min_correspondence_ratio=i.min_correspondence_ratio,
-        degeneracy_threshold=i.degeneracy_threshold,
-        sigma=i.sigma,
-        full_search_iterations=i.full_search_iterations,
-        walk_below=i.walk_below,
-        trim_freeze_iteration=i.trim_freeze_iteration,
-        score_distance=i.score_distance,
-        robust_scale=i.robust_scale,
-        trim_floor=i.trim_floor,
-    )
+    """The matcher parameters of an ``[odometry]`` section (``[odometry.icp]``)."""
+    return to_params(s.icp, IcpParams)
 
 
 def odometry_params(s: OdometrySettings) -> OdometryParams:
     """The odometry parameters of an ``[odometry]`` section."""
-    return OdometryParams(
-        icp=icp_params(s),
-        keyframe_distance=s.keyframe_distance,
-        keyframe_angle=s.keyframe_angle,
-        keyframe_scans=s.keyframe_scans,
-        submap_keyframes=s.submap_keyframes,
-        normal_window=s.normal_window,
-        max_flatness=s.max_flatness,
-        max_segment_length=s.max_segment_length,
-        segment_range_factor=s.segment_range_factor,
-        match_stride=s.match_stride,
-        keyframe_stride=s.keyframe_stride,
-        max_match_points=s.max_match_points,
-        max_keyframe_points=s.max_keyframe_points,
-        hypothesis_distance=s.hypothesis_distance,
-        hypothesis_angle=s.hypothesis_angle,
-        hypothesis_retry_score=s.hypothesis_retry_score,
-        hypothesis_margin=s.hypothesis_margin,
-        min_score=s.min_score,
-        failed_keyframe_after=s.failed_keyframe_after,
-        revisit_keyframes=s.revisit_keyframes,
-        revisit_radius=s.revisit_radius,
-        revisit_spacing=s.revisit_spacing,
-        revisit_angle=s.revisit_angle,
-        revisit_max_archive=s.revisit_max_archive,
-        revisit_min_score=s.revisit_min_score,
-        revisit_every=s.revisit_every,
-        revisit_min_age=s.revisit_min_age,
-        revisit_degeneracy=s.revisit_degeneracy,
-        revisit_gain_check=s.revisit_gain_check,
-        revisit_free_correction=s.revisit_free_correction,
-        revisit_free_angle=s.revisit_free_angle,
-        revisit_min_gain=s.revisit_min_gain,
-        rebuild_every=s.rebuild_every,
-        odom_sigma_xy=s.odom_sigma_xy,
-        odom_sigma_xy_rel=s.odom_sigma_xy_rel,
-        odom_sigma_yaw=s.odom_sigma_yaw,
-        odom_sigma_yaw_rel=s.odom_sigma_yaw_rel,
-        cv_sigma_xy=s.cv_sigma_xy,
-        cv_sigma_yaw=s.cv_sigma_yaw,
-    )
+    return to_params(s, OdometryParams)
 
 
 @dataclass

@@ -59,7 +59,9 @@ def _dataset(path: Path) -> str:
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
     from algos import se2
-    from algos.icp import Matcher, Reference, scan_points
+    from algos.icp import Matcher
+    from algos.icp_reference import Reference
+    from algos.icp_table import scan_points
     from algos.metrics import relation_metric
     from runtime import config as config_mod
     from runtime.carmen import read_log

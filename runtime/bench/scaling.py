@@ -189,7 +189,8 @@ def _scene(beams: int, poses: int, seed: int = 0) -> List[Tuple[np.ndarray, np.n
 
 
 def matching_scaling(beam_counts: List[int], matches: int) -> Dict[str, Any]:
-    from algos.icp import Matcher, Reference
+    from algos.icp import Matcher
+    from algos.icp_reference import Reference
     from runtime.pipeline2d import icp_params
     from runtime.settings.odometry import OdometrySettings
 

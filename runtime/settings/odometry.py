@@ -210,6 +210,13 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     odom_sigma_yaw_rel: Annotated[float, doc("... plus this x the turn", ge=0)] = 0.1
     cv_sigma_xy: Annotated[float, doc("constant-velocity/IMU prior: translation sigma (0 = no prior term)", "m", ge=0)] = 0.0
     cv_sigma_yaw: Annotated[float, doc("constant-velocity/IMU prior: yaw sigma (0 = no prior term)", "rad", ge=0)] = 0.0
+    min_twist_dt: Annotated[
+        float,
+        doc("the constant-velocity twist is re-estimated only over scan intervals at least this long (scans "
+            "queued during a stall come out a few ms apart: motion / 3 ms is no velocity)", "s", ge=0),
+    ] = 0.01
+    max_speed: Annotated[float, doc("cap of that twist's speed (0 = no cap)", "m/s", ge=0)] = 10.0
+    max_turn_rate: Annotated[float, doc("cap of that twist's turn rate (0 = no cap)", "rad/s", ge=0)] = 10.0
     publish_topic: Annotated[str, doc("topic of the Odometry messages", min_length=1)] = "odom"
     deskewed_topic: Annotated[str, doc("topic of the deskewed scans", min_length=1)] = "scan.deskewed"
     icp: IcpSettings = IcpSettings()
