@@ -29,16 +29,17 @@ import numpy as np
 
 @dataclass(frozen=True)
 class CloudToScanParams:
-    """Height band and angular grid of the flattened scan (m, rad)."""
+    """Height band and angular grid of the flattened scan (m, rad). No defaults here: they live in the
+    ``[obstacles]`` settings ``cloud_*`` (runtime/settings/obstacles.py), which build these objects."""
 
-    min_height: float = 0.05
-    max_height: float = 1.0
-    angle_min: float = -math.pi
-    angle_max: float = math.pi
-    angle_increment: float = math.radians(0.5)
-    range_min: float = 0.1
-    range_max: float = 40.0
-    origin: Tuple[float, float] = (0.0, 0.0)
+    min_height: float
+    max_height: float
+    angle_min: float
+    angle_max: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    origin: Tuple[float, float]
 
     def __post_init__(self) -> None:
         if self.angle_increment <= 0:

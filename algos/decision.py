@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Literal, Optional, Sequence, Tuple
 
 Mode = Literal["auto", "hold", "forward", "backward"]
@@ -77,14 +77,10 @@ def parse_action(text: str) -> Action:
 
 @dataclass(frozen=True)
 class Policy:
-    """Level -> command. Every level must be present."""
+    """Level -> command. Every level must be present. (The product's table is the ``[decision]``
+    settings' ``critical`` ... ``clear``, see :meth:`from_strings`.)"""
 
-    table: Tuple[Tuple[str, Action], ...] = (
-        ("CRITICAL", STOP),
-        ("MODERATE", Action("forward", 80)),
-        ("FRIENDLY", Action("forward", 150)),
-        ("CLEAR", Action("forward", 150)),
-    )
+    table: Tuple[Tuple[str, Action], ...]
 
     def __post_init__(self) -> None:
         keys = [k for k, _ in self.table]
@@ -104,10 +100,12 @@ class Policy:
 @dataclass
 class Ramp:
     """Rate limiter on the signed duty. ``accel`` limits |v| increases (PWM/s), ``decel`` decreases
-    (inf = at once). ``step(target, dt)`` returns the new value; ``stop()`` zeroes it at once."""
+    (inf = at once). ``step(target, dt)`` returns the new value; ``stop()`` zeroes it at once.
+    The limits come from the ``[decision]`` settings (``accel_limit``, ``decel_limit``); ``value`` is
+    state (the current duty)."""
 
-    accel: float = 300.0
-    decel: float = math.inf
+    accel: float
+    decel: float
     value: float = 0.0
 
     def stop(self) -> float:
@@ -151,13 +149,16 @@ class Decision:
 
 @dataclass
 class DriveDecision:
-    """Mode + policy + ramp. Call :meth:`update` on every obstacle state and on a timer."""
+    """Mode + policy + ramp. Call :meth:`update` on every obstacle state and on a timer.
 
-    policy: Policy = field(default_factory=Policy)
-    ramp: Ramp = field(default_factory=Ramp)
+    ``policy``, ``ramp`` and ``max_manual_speed`` come from the ``[decision]`` settings; ``mode``
+    and ``manual_speed`` are state (their values at start)."""
+
+    policy: Policy
+    ramp: Ramp
+    max_manual_speed: int
     mode: Mode = "auto"
     manual_speed: int = 0
-    max_manual_speed: int = 255
 
     # -- modes (the control commands) ---------------------------------------------------------------
     def hold(self) -> None:

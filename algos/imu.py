@@ -159,30 +159,31 @@ def _quats_exp(w: np.ndarray, dt: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ImuFilterParams:
-    """Tuning of :class:`ImuEstimator`. Defaults suit an MPU6050-class IMU at 20-200 Hz."""
+    """Tuning of :class:`ImuEstimator`. No defaults here: they live, with units and ranges, in the
+    ``[imu]`` settings (runtime/settings/imu.py; they suit an MPU6050-class IMU at 20-200 Hz)."""
 
     #: Length of the stillness window (s).
-    still_window: float = 0.5
+    still_window: float
     #: Per-axis standard deviation limits inside the window (rad/s, m/s²).
-    still_gyro_std: float = 0.01
-    still_accel_std: float = 0.08
+    still_gyro_std: float
+    still_accel_std: float
     #: | |mean specific force| - g | must be below this (m/s²) to call it rest.
-    still_gravity_tol: float = 0.5
+    still_gravity_tol: float
     #: |window mean gyro - bias| limit once a bias is known, and before (rad/s). The latter is wider
     #: because the unknown bias itself can be a few °/s.
-    still_rate_max: float = 0.02
-    initial_rate_max: float = 0.1
+    still_rate_max: float
+    initial_rate_max: float
     #: Time constant of the bias average after the first ``bias_tau`` seconds of rest (s).
-    bias_tau: float = 10.0
+    bias_tau: float
     #: Output exactly zero angular rate while still (the zero-velocity update).
-    zero_rate_when_still: bool = True
+    zero_rate_when_still: bool
     #: Mahony proportional gain (1/s): how fast roll/pitch follow gravity.
-    kp: float = 1.0
+    kp: float
     #: The accelerometer corrects attitude only when | |a| - g | is below this (m/s²).
-    accel_gate: float = 1.0
+    accel_gate: float
     #: Longest gap integrated as is (s); longer gaps are clipped (a lost stretch of samples).
-    max_dt: float = 0.1
-    gravity: float = STANDARD_GRAVITY
+    max_dt: float
+    gravity: float
 
     def __post_init__(self) -> None:
         for name in ("still_window", "still_gyro_std", "still_accel_std", "still_gravity_tol",
@@ -298,8 +299,8 @@ class ImuEstimate(NamedTuple):
 class ImuEstimator:
     """Bias, stillness and attitude for one IMU stream (samples in the body frame, time-ordered)."""
 
-    def __init__(self, params: Optional[ImuFilterParams] = None, initial_bias: Vec3 = (0.0, 0.0, 0.0)) -> None:
-        self.p = params or ImuFilterParams()
+    def __init__(self, params: ImuFilterParams, initial_bias: Vec3 = (0.0, 0.0, 0.0)) -> None:
+        self.p = params
         self.detector = StillnessDetector(self.p)
         self.bias: Vec3 = tuple(float(b) for b in initial_bias)  # type: ignore[assignment]
         self.bias_samples = 0

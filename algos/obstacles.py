@@ -36,7 +36,7 @@ one the issue asks for.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Literal, Tuple
 
 import numpy as np
@@ -51,11 +51,12 @@ SEVERITY: Dict[str, int] = {"CLEAR": 0, "FRIENDLY": 1, "MODERATE": 2, "CRITICAL"
 @dataclass(frozen=True)
 class Footprint:
     """The rover's rectangle in base_link (m). ``center_x`` is where its centre sits on the x axis
-    (base_link is often the rear axle, so the centre is ahead of it)."""
+    (base_link is often the rear axle, so the centre is ahead of it). From the ``[obstacles]``
+    settings ``footprint_*``."""
 
-    length: float = 0.6
-    width: float = 0.45
-    center_x: float = 0.0
+    length: float
+    width: float
+    center_x: float
 
     def distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Distance of each point from the rectangle's edge; 0 inside."""
@@ -66,20 +67,21 @@ class Footprint:
 
 @dataclass(frozen=True)
 class ObstacleParams:
-    """Every knob of the classifier (SI units). Defaults follow issue 6."""
+    """Every knob of the classifier (SI units). No defaults here: they live, with units and ranges, in
+    the ``[obstacles]`` settings (runtime/settings/obstacles.py), which build these objects."""
 
-    footprint: Footprint = field(default_factory=Footprint)
-    critical_radius: float = 0.7
-    moderate_radius: float = 1.5
-    friendly_radius: float = 2.0
-    min_range: float = 0.0
-    max_range: float = 30.0
-    smooth_window: int = 3
-    cluster_alpha: float = 0.15
-    cluster_r_max: float = 10.0
-    min_points: int = 3
-    max_missing_beams: int = 2
-    sector_half_angle: float = math.pi / 2
+    footprint: Footprint
+    critical_radius: float
+    moderate_radius: float
+    friendly_radius: float
+    min_range: float
+    max_range: float
+    smooth_window: int
+    cluster_alpha: float
+    cluster_r_max: float
+    min_points: int
+    max_missing_beams: int
+    sector_half_angle: float
 
     def __post_init__(self) -> None:
         if not 0 < self.critical_radius <= self.moderate_radius <= self.friendly_radius:

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from algos.cloud_to_scan import CloudToScanParams, cloud_to_scan
+from tests import product_params as pp
 
 
 def reference(xyz: np.ndarray, p: CloudToScanParams) -> np.ndarray:
@@ -36,7 +37,7 @@ def reference(xyz: np.ndarray, p: CloudToScanParams) -> np.ndarray:
     return np.array(ranges, dtype=np.float32)
 
 
-P = CloudToScanParams(min_height=0.0, max_height=1.0, angle_increment=math.radians(1.0), range_min=0.2, range_max=20.0)
+P = pp.cloud(min_height=0.0, max_height=1.0, angle_increment=math.radians(1.0), range_min=0.2, range_max=20.0)
 
 
 def test_height_band_nearest_per_bin_and_inf_for_empty() -> None:
@@ -68,7 +69,7 @@ def test_height_band_nearest_per_bin_and_inf_for_empty() -> None:
 
 
 def test_beam_count_is_ceil_and_angle_max_goes_to_last_bin() -> None:
-    p = CloudToScanParams(min_height=-1, max_height=1, angle_min=-1.0, angle_max=1.0, angle_increment=0.3)
+    p = pp.cloud(min_height=-1, max_height=1, angle_min=-1.0, angle_max=1.0, angle_increment=0.3)
     assert p.beams == 7  # ceil(2.0 / 0.3)
     xyz = np.array([[math.cos(1.0), math.sin(1.0), 0.0], [math.cos(-1.0), math.sin(-1.0), 0.0]])
     out = cloud_to_scan(xyz, p)
@@ -79,7 +80,7 @@ def test_beam_count_is_ceil_and_angle_max_goes_to_last_bin() -> None:
 
 
 def test_origin_offset_measures_from_the_sensor() -> None:
-    p = CloudToScanParams(min_height=0.0, max_height=1.0, origin=(0.5, 0.0))
+    p = pp.cloud(min_height=0.0, max_height=1.0, origin=(0.5, 0.0))
     out = cloud_to_scan(np.array([[2.5, 0.0, 0.5]]), p)
     assert np.nanmin(out.ranges) == pytest.approx(2.0)
 

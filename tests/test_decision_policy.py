@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from algos.decision import STOP, Action, DriveDecision, Policy, Ramp, parse_action
+from algos.decision import STOP, Action, DriveDecision, Policy, parse_action
+from tests import product_params as pp
 
 
 def settle(d: DriveDecision, level: str, seconds: float = 2.0, dt: float = 0.05) -> Action:
@@ -21,12 +22,12 @@ def settle(d: DriveDecision, level: str, seconds: float = 2.0, dt: float = 0.05)
     [("CRITICAL", "STOP"), ("MODERATE", "F80"), ("FRIENDLY", "F150"), ("CLEAR", "F150")],
 )
 def test_default_table(level: str, expected: str) -> None:
-    assert str(settle(DriveDecision(), level)) == expected
+    assert str(settle(pp.decision(), level)) == expected
 
 
 def test_table_is_configurable_but_critical_must_stop() -> None:
     p = Policy.from_strings({"CRITICAL": "STOP", "MODERATE": "F60", "FRIENDLY": "F100", "CLEAR": "F200"})
-    d = DriveDecision(policy=p)
+    d = pp.decision(policy=p)
     assert str(settle(d, "MODERATE")) == "F60"
     assert str(settle(d, "CLEAR")) == "F200"
     with pytest.raises(ValueError):
@@ -46,7 +47,7 @@ def test_parse_action() -> None:
 
 
 def test_ramp_limits_acceleration() -> None:
-    d = DriveDecision(ramp=Ramp(accel=300.0))
+    d = pp.decision(ramp=pp.ramp(accel=300.0))
     speeds = [d.update("CLEAR", [], 0.05).command.speed for _ in range(12)]
     assert speeds[:10] == [15, 30, 45, 60, 75, 90, 105, 120, 135, 150]
     assert speeds[10:] == [150, 150]
@@ -55,7 +56,7 @@ def test_ramp_limits_acceleration() -> None:
 
 
 def test_stop_is_never_ramped() -> None:
-    d = DriveDecision(ramp=Ramp(accel=300.0, decel=50.0))
+    d = pp.decision(ramp=pp.ramp(accel=300.0, decel=50.0))
     settle(d, "CLEAR")
     assert d.update("CRITICAL", [], 0.05).command == STOP
     assert d.ramp.value == 0.0
@@ -64,17 +65,17 @@ def test_stop_is_never_ramped() -> None:
 
 
 def test_deceleration_limit_and_immediate_default() -> None:
-    d = DriveDecision(ramp=Ramp(accel=300.0))  # decel inf: at once
+    d = pp.decision(ramp=pp.ramp(accel=300.0))  # decel inf: at once
     settle(d, "CLEAR")
     assert d.update("MODERATE", [], 0.05).command == Action("forward", 80)
-    d2 = DriveDecision(ramp=Ramp(accel=300.0, decel=200.0))
+    d2 = pp.decision(ramp=pp.ramp(accel=300.0, decel=200.0))
     settle(d2, "CLEAR")
     seq = [d2.update("MODERATE", [], 0.05).command.speed for _ in range(8)]
     assert seq[:7] == [140, 130, 120, 110, 100, 90, 80] and seq[7] == 80
 
 
 def test_reversal_passes_through_zero() -> None:
-    r = Ramp(accel=1000.0, decel=400.0)
+    r = pp.ramp(accel=1000.0, decel=400.0)
     r.value = 100.0
     vals = [r.step(-100.0, 0.05) for _ in range(12)]
     i0 = vals.index(0.0)
@@ -84,7 +85,7 @@ def test_reversal_passes_through_zero() -> None:
 
 def test_failsafe_overrides_every_mode() -> None:
     for setup in (lambda d: None, lambda d: d.manual("forward", 200), lambda d: d.manual("backward", 100)):
-        d = DriveDecision()
+        d = pp.decision()
         setup(d)
         settle(d, "CLEAR")
         out = d.update("CLEAR", ["loop stall 400 ms"], 0.05)
@@ -92,12 +93,12 @@ def test_failsafe_overrides_every_mode() -> None:
 
 
 def test_no_perception_is_stop() -> None:
-    d = DriveDecision()
+    d = pp.decision()
     assert d.update(None, [], 0.05).command == STOP
 
 
 def test_manual_modes() -> None:
-    d = DriveDecision()
+    d = pp.decision()
     d.hold()
     assert settle(d, "CLEAR") == STOP and d.mode == "hold"
     d.resume()
@@ -120,7 +121,7 @@ def test_manual_modes() -> None:
 
 
 def test_manual_speed_validation() -> None:
-    d = DriveDecision(max_manual_speed=120)
+    d = pp.decision(max_manual_speed=120)
     for bad in (-1, 256, 1.5, True, "10"):
         with pytest.raises(ValueError):
             d.manual("forward", bad)  # type: ignore[arg-type]
@@ -136,4 +137,4 @@ def test_action_signed_round_trip() -> None:
         assert Action.from_signed(a.signed) == a
     assert Action.from_signed(0.4) == STOP
     assert Action.from_signed(-1000) == Action("backward", 255)
-    assert math.isinf(Ramp().decel)
+    assert math.isinf(pp.ramp().decel)

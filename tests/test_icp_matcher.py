@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from algos import se2
-from algos.icp import IcpParams, Matcher, Reference, build_table, scan_points, segments_from_ordered, transform_table
+from algos.icp_reference import Reference
+from algos.icp_table import build_table, scan_points, segments_from_ordered, transform_table
+from tests import product_params as pp
 
 Segment = Tuple[float, float, float, float]
 
@@ -83,7 +85,7 @@ def test_exact_recovery_of_known_transforms(window: int, truth) -> None:
     world = room_world()
     ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=window)
     pts = finite(scan_at(world, truth))
-    res = Matcher(IcpParams(max_iterations=50, degeneracy_threshold=0.0)).match(ref, pts, (0, 0, 0))
+    res = pp.matcher(max_iterations=50, degeneracy_threshold=0.0).match(ref, pts, (0, 0, 0))
     assert res.ok and res.converged
     et, er = err(truth, res.pose)
     # noise-free: only the discretisation of the walls into beams remains
@@ -95,7 +97,7 @@ def test_recovery_with_noise_and_missing_returns() -> None:
     truth = (0.2, 0.1, 0.08)
     ref = Reference.from_scan(scan_at(world, (0, 0, 0), noise=0.01, seed=1), normal_window=2)
     pts = finite(scan_at(world, truth, noise=0.01, drop=0.3, seed=2))
-    res = Matcher(IcpParams(max_iterations=50)).match(ref, pts, (0, 0, 0))
+    res = pp.matcher(max_iterations=50).match(ref, pts, (0, 0, 0))
     assert res.ok
     et, er = err(truth, res.pose)
     assert et < 0.01 and er < math.radians(0.3), (et, math.degrees(er))
@@ -109,7 +111,7 @@ def test_degenerate_corridor_keeps_the_prior_along_it() -> None:
     guess = (0.1, 0.0, 0.0)  # the prior says 0.1 m
     ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
     pts = finite(scan_at(world, truth))
-    res = Matcher(IcpParams(max_iterations=50, degeneracy_threshold=0.03)).match(ref, pts, guess)
+    res = pp.matcher(max_iterations=50, degeneracy_threshold=0.03).match(ref, pts, guess)
     assert res.ok
     assert "x" in res.degenerate
     assert abs(res.pose[0] - guess[0]) < 1e-6  # along the corridor: the prior, not a slide
@@ -118,7 +120,7 @@ def test_degenerate_corridor_keeps_the_prior_along_it() -> None:
     # the covariance says which direction is unconstrained
     assert res.covariance[0, 0] > 1e4 * res.covariance[1, 1]
     # without the rule a perfectly degenerate system blows up: a failed match, never a silent slide
-    free = Matcher(IcpParams(max_iterations=50, degeneracy_threshold=0.0)).match(ref, pts, guess)
+    free = pp.matcher(max_iterations=50, degeneracy_threshold=0.0).match(ref, pts, guess)
     assert free.degenerate == ()
     assert not free.ok  # (singular, or the huge step leaves the corridor: either way not trusted)
 
@@ -129,7 +131,7 @@ def test_prior_information_holds_unconstrained_directions() -> None:
     pts = finite(scan_at(world, (0.4, 0.05, 0.0)))
     guess = (0.2, 0.0, 0.0)
     info = np.diag([1e-2, 1e-2, 1e-2])  # weak: any real constraint wins
-    res = Matcher(IcpParams(max_iterations=50)).match(ref, pts, guess, prior_information=info)
+    res = pp.matcher(max_iterations=50).match(ref, pts, guess, prior_information=info)
     assert res.ok
     assert abs(res.pose[0] - 0.2) < 1e-3  # along: the prior
     assert abs(res.pose[1] - 0.05) < 1e-3  # across: the scan
@@ -139,12 +141,12 @@ def test_iteration_cap_and_convergence() -> None:
     world = room_world()
     ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
     pts = finite(scan_at(world, (0.3, 0.2, 0.15)))
-    one = Matcher(IcpParams(max_iterations=1)).match(ref, pts, (0, 0, 0))
+    one = pp.matcher(max_iterations=1).match(ref, pts, (0, 0, 0))
     assert one.iterations == 1 and not one.converged
-    many = Matcher(IcpParams(max_iterations=100)).match(ref, pts, (0, 0, 0))
+    many = pp.matcher(max_iterations=100).match(ref, pts, (0, 0, 0))
     assert many.converged and many.iterations < 100
     # looser epsilon: converges no later
-    loose = Matcher(IcpParams(max_iterations=100, epsilon_xy=1e-3, epsilon_theta=1e-3)).match(ref, pts, (0, 0, 0))
+    loose = pp.matcher(max_iterations=100, epsilon_xy=1e-3, epsilon_theta=1e-3).match(ref, pts, (0, 0, 0))
     assert loose.converged and loose.iterations <= many.iterations
 
 
@@ -154,7 +156,7 @@ def test_gate_limits_correspondences() -> None:
     pts = finite(scan_at(world, (0.0, 0.0, 0.0)))
     far = pts + np.array([0.0, 0.0])
     far = np.vstack([far, far[:50] * 3.0 + 40.0])  # 50 points tens of metres from anything
-    res = Matcher(IcpParams(max_iterations=5)).match(ref, far, (0, 0, 0))
+    res = pp.matcher(max_iterations=5).match(ref, far, (0, 0, 0))
     assert res.ok
     assert res.correspondences <= pts.shape[0]  # the far points found no partner inside the gate
 
@@ -168,9 +170,9 @@ def test_trimming_rejects_clutter() -> None:
     k = pts.shape[0] // 4
     clutter = pts[rng.choice(pts.shape[0], k, replace=False)] + rng.normal(0, 0.25, (k, 2))  # 25 % junk near walls
     both = np.vstack([pts, clutter])
-    trimmed = Matcher(IcpParams(max_iterations=60)).match(ref, both, (0, 0, 0))
-    plain = Matcher(
-        IcpParams(max_iterations=60, outliers_max_perc=1.0, outliers_adaptive_mult=1e9)
+    trimmed = pp.matcher(max_iterations=60).match(ref, both, (0, 0, 0))
+    plain = pp.matcher(
+        max_iterations=60, outliers_max_perc=1.0, outliers_adaptive_mult=1e9
     ).match(ref, both, (0, 0, 0))
     assert trimmed.ok and plain.ok
     et_t, _ = err(truth, trimmed.pose)
@@ -184,12 +186,12 @@ def test_max_correction_and_too_few_points_fail_cleanly() -> None:
     world = room_world()
     ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
     pts = finite(scan_at(world, (0.3, 0.0, 0.0)))
-    res = Matcher(IcpParams(max_iterations=50, max_correction_xy=0.1)).match(ref, pts, (0, 0, 0))
+    res = pp.matcher(max_iterations=50, max_correction_xy=0.1).match(ref, pts, (0, 0, 0))
     assert not res.ok and res.reason == "max_correction"
     assert np.allclose(res.pose, 0.0)  # a failed match returns the first guess
-    few = Matcher(IcpParams(min_correspondences=20)).match(ref, pts[:5], (0, 0, 0))
+    few = pp.matcher(min_correspondences=20).match(ref, pts[:5], (0, 0, 0))
     assert not few.ok and few.reason == "too_few_points"
-    empty_area = Matcher(IcpParams()).match(ref, pts + 100.0, (0, 0, 0))
+    empty_area = pp.matcher().match(ref, pts + 100.0, (0, 0, 0))
     assert not empty_area.ok and empty_area.reason == "too_few_correspondences"
 
 
@@ -197,8 +199,8 @@ def test_walking_search_agrees_with_full_search_on_small_motion() -> None:
     world = room_world()
     ref = Reference.from_scan(scan_at(world, (0, 0, 0), n=721), normal_window=2)
     pts = finite(scan_at(world, (0.02, 0.01, 0.005), n=721))
-    full = Matcher(IcpParams(max_iterations=40, full_search_iterations=40)).match(ref, pts, (0, 0, 0))
-    walk = Matcher(IcpParams(max_iterations=40, full_search_iterations=2, walk_below=0.01)).match(ref, pts, (0, 0, 0))
+    full = pp.matcher(max_iterations=40, full_search_iterations=40).match(ref, pts, (0, 0, 0))
+    walk = pp.matcher(max_iterations=40, full_search_iterations=2, walk_below=0.01).match(ref, pts, (0, 0, 0))
     assert full.ok and walk.ok
     assert err(full.pose, walk.pose)[0] < 2e-3
 
@@ -227,7 +229,7 @@ def test_tables_move_with_the_pose_and_concatenate() -> None:
     pts = finite(scan_at([(se2.transform_points(pose, np.array([[s[0], s[1]]]))[0].tolist()
                           + se2.transform_points(pose, np.array([[s[2], s[3]]]))[0].tolist()) for s in world],
                          pose))
-    res = Matcher(IcpParams(max_iterations=30)).match(Reference(moved), pts, (pose[0] + 0.05, pose[1], pose[2]))
+    res = pp.matcher(max_iterations=30).match(Reference(moved), pts, (pose[0] + 0.05, pose[1], pose[2]))
     assert res.ok
 
 
@@ -245,14 +247,14 @@ def test_thinned_table_keeps_lines_and_neighbours() -> None:
 
 def test_bad_inputs_raise() -> None:
     with pytest.raises(ValueError):
-        IcpParams(max_iterations=0)
+        pp.icp(max_iterations=0)
     with pytest.raises(ValueError):
-        IcpParams(outliers_max_perc=0.0)
+        pp.icp(outliers_max_perc=0.0)
     with pytest.raises(ValueError):
         Reference(np.zeros((1, 10)))
     ref = Reference.from_scan(scan_at(room_world(), (0, 0, 0)))
     with pytest.raises(ValueError):
-        Matcher().match(ref, finite(scan_at(room_world(), (0, 0, 0))), (0, 0, 0), weights=np.ones(3))
+        pp.matcher().match(ref, finite(scan_at(room_world(), (0, 0, 0))), (0, 0, 0), weights=np.ones(3))
 
 
 @pytest.mark.parametrize("fov_deg", [180.0, 270.0, 360.0])

@@ -10,13 +10,13 @@ import pytest
 
 from algos.imu import (
     ImuEstimator,
-    ImuFilterParams,
     RotationHistory,
     quat_from_rpy,
     quat_to_matrix,
     rpy_from_quat,
     rpy_matrix,
 )
+from tests import product_params as pp
 
 G = 9.80665
 LSB_GYRO = math.radians(2000) / 32768  # the WT61C's gyro resolution, 0.061 °/s
@@ -52,7 +52,7 @@ def run(est: ImuEstimator, hist: RotationHistory, stream) -> None:
 @pytest.mark.parametrize("zero_when_still", [False, True])
 def test_still_segment_removes_constant_gyro_offset(zero_when_still: bool) -> None:
     bias = (0.012, -0.02, math.radians(2.0))  # 2 °/s on yaw would be 120 °/min uncorrected
-    est = ImuEstimator(ImuFilterParams(zero_rate_when_still=zero_when_still))
+    est = ImuEstimator(pp.imu(zero_rate_when_still=zero_when_still))
     hist = RotationHistory(capacity=20000)
     run(est, hist, still_stream(10.0, bias))  # 10 s of stillness
     assert est.still and est.bias_valid
@@ -69,7 +69,7 @@ def test_still_segment_removes_constant_gyro_offset(zero_when_still: bool) -> No
 
 def test_bias_learnt_at_rest_keeps_a_known_turn_accurate() -> None:
     bias = (0.004, -0.006, math.radians(1.5))
-    est = ImuEstimator()
+    est = ImuEstimator(pp.imu())
     hist = RotationHistory(capacity=20000)
     run(est, hist, still_stream(10.0, bias))
     # Then a 90° turn in 2 s with a raised-cosine rate profile, then rest again.
@@ -90,13 +90,13 @@ def test_bias_learnt_at_rest_keeps_a_known_turn_accurate() -> None:
 
 def test_steady_turn_is_not_mistaken_for_rest() -> None:
     # Zero variance (a rover spinning on the spot at a constant 0.3 rad/s) but not at rest.
-    est = ImuEstimator()
+    est = ImuEstimator(pp.imu())
     for k in range(500):
         e = est.update(k * 0.01, (0, 0, G), (0.0, 0.0, 0.3))
         assert not e.still
     assert est.bias == (0.0, 0.0, 0.0)
     # Once a bias is known, even a slow steady turn (0.05 rad/s ≈ 2.9 °/s) is motion.
-    est2 = ImuEstimator()
+    est2 = ImuEstimator(pp.imu())
     run(est2, RotationHistory(), still_stream(3.0, (0.0, 0.0, 0.01)))
     assert est2.bias_valid
     b = est2.bias
@@ -107,13 +107,13 @@ def test_steady_turn_is_not_mistaken_for_rest() -> None:
 
 
 def test_vibration_or_linear_motion_is_not_rest() -> None:
-    est = ImuEstimator()
+    est = ImuEstimator(pp.imu())
     rng = np.random.default_rng(0)
     for k in range(300):
         a = np.array([0.0, 0.0, G]) + rng.normal(0, 0.5, 3)  # shaking
         e = est.update(k * 0.01, a, rng.normal(0, 0.0005, 3))
         assert not e.still
-    est2 = ImuEstimator()
+    est2 = ImuEstimator(pp.imu())
     for k in range(300):  # held still but accelerating along x at 2 m/s² (a vehicle): |a| != g
         e = est2.update(k * 0.01, (2.0 + 1.0, 0.0, G), (0.0, 0.0, 0.0))
     assert not e.still or abs(math.hypot(3.0, G) - G) < 0.5  # gravity tolerance says which
@@ -122,7 +122,7 @@ def test_vibration_or_linear_motion_is_not_rest() -> None:
 def test_roll_pitch_from_gravity() -> None:
     roll, pitch = 0.3, -0.2
     f = rpy_matrix(roll, pitch, 0.0).T @ np.array([0, 0, G])  # specific force of a tilted body
-    est = ImuEstimator()
+    est = ImuEstimator(pp.imu())
     for k in range(100):
         est.update(k * 0.01, f, (0.0, 0.0, 0.0))
     r, p, _ = est.rpy
@@ -133,7 +133,7 @@ def test_roll_pitch_from_gravity() -> None:
 def test_unremoved_roll_bias_is_held_by_gravity_while_moving() -> None:
     # Always turning (never still), gyro x has a 0.02 rad/s bias the estimator cannot learn:
     # gravity keeps the roll error bounded near bias/kp instead of growing by 1.2 rad per minute.
-    est = ImuEstimator(ImuFilterParams(kp=1.0))
+    est = ImuEstimator(pp.imu(kp=1.0))
     yaw = 0.0
     for k in range(6000):
         t = k * 0.01
@@ -145,7 +145,7 @@ def test_unremoved_roll_bias_is_held_by_gravity_while_moving() -> None:
 
 
 def test_linear_acceleration_does_not_tilt_the_estimate() -> None:
-    est = ImuEstimator(ImuFilterParams(accel_gate=1.0))
+    est = ImuEstimator(pp.imu(accel_gate=1.0))
     for k in range(100):
         est.update(k * 0.01, (0, 0, G), (0.0, 0.0, 0.0))
     for k in range(100, 300):  # 5 m/s² forward push for 2 s: |a| = 11.0, outside the gate
@@ -155,7 +155,7 @@ def test_linear_acceleration_does_not_tilt_the_estimate() -> None:
 
 
 def test_zero_yaw_and_reset_bias() -> None:
-    est = ImuEstimator()
+    est = ImuEstimator(pp.imu())
     est.update(0.0, (0, 0, G), (0, 0, 0))
     for k in range(1, 101):
         est.update(k * 0.01, (0, 0, G), (0, 0, 1.0))
@@ -170,9 +170,9 @@ def test_zero_yaw_and_reset_bias() -> None:
 
 def test_params_are_validated() -> None:
     with pytest.raises(ValueError):
-        ImuFilterParams(still_window=0)
+        pp.imu(still_window=0)
     with pytest.raises(ValueError):
-        ImuFilterParams(kp=-1)
+        pp.imu(kp=-1)
 
 
 # -- RotationHistory ----------------------------------------------------------------------------

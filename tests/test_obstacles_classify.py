@@ -12,7 +12,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from algos.obstacles import (
-    Footprint,
     Hysteresis,
     ObstacleParams,
     classify_scan,
@@ -20,11 +19,12 @@ from algos.obstacles import (
     level_for,
     worst,
 )
+from tests import product_params as pp
 
 N = 1440
 AMIN = -0.75 * math.pi
 INC = 1.5 * math.pi / N  # a 270° Lakibeam-like scan at 0.1875°
-P = ObstacleParams()  # footprint 0.6 x 0.45 centred at the origin: front edge x = 0.3, sides y = ±0.225
+P = pp.obstacles()  # footprint 0.6 x 0.45 centred at the origin: front edge x = 0.3, sides y = ±0.225
 
 
 def cast(circles: Iterable[Tuple[float, float, float]], origin=(0.0, 0.0), n=N, amin=AMIN, inc=INC) -> np.ndarray:
@@ -72,10 +72,10 @@ def test_distance_is_from_the_footprint_not_the_sensor() -> None:
     c = classify(cast([(0.95, 0.0, 0.05)]))
     assert c.level == "CRITICAL" and c.nearest == pytest.approx(0.6, abs=0.01)
     # A longer rover reaches further: the same pole is then 0.3 m away.
-    long = ObstacleParams(footprint=Footprint(length=1.2, width=0.45))
+    long = pp.obstacles(footprint=pp.footprint(length=1.2, width=0.45))
     assert classify(cast([(0.95, 0.0, 0.05)]), p=long).nearest == pytest.approx(0.3, abs=0.01)
     # Footprint centred ahead of base_link (base_link at the rear axle).
-    fwd = ObstacleParams(footprint=Footprint(length=0.6, width=0.45, center_x=0.3))
+    fwd = pp.obstacles(footprint=pp.footprint(length=0.6, width=0.45, center_x=0.3))
     assert classify(cast([(1.25, 0.0, 0.05)]), p=fwd).nearest == pytest.approx(0.6, abs=0.01)
 
 
@@ -159,7 +159,7 @@ def test_cluster_statistics_of_a_pole() -> None:
 
 
 def test_adaptive_threshold_grows_with_range() -> None:
-    p = ObstacleParams(cluster_alpha=0.15, cluster_r_max=10.0)
+    p = pp.obstacles(cluster_alpha=0.15, cluster_r_max=10.0)
     # Two points 0.2 m apart: split near the rover (d = 0.165 at 1 m), joined far away (d = 0.285 at 9 m).
     for rng_, joined in ((1.0, False), (9.0, True)):
         x = np.array([rng_, rng_])
@@ -236,6 +236,6 @@ def test_worst_and_level_for() -> None:
     assert worst(["FRIENDLY", "CRITICAL", "CLEAR"]) == "CRITICAL"
     assert level_for(math.inf, P) == "CLEAR"
     with pytest.raises(ValueError):
-        ObstacleParams(critical_radius=2.0, moderate_radius=1.0)
+        pp.obstacles(critical_radius=2.0, moderate_radius=1.0)
     with pytest.raises(ValueError):
-        ObstacleParams(smooth_window=4)
+        pp.obstacles(smooth_window=4)

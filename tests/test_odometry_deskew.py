@@ -9,11 +9,12 @@ import pytest
 
 from algos import se2
 from algos.deskew import deskew, deskew_constant_velocity, gyro_covers, skew_points, yaw_from_gyro
-from algos.icp import IcpParams, Matcher, Reference
+from algos.icp_reference import Reference
 from runtime.messages import LaserScan
 from runtime.pipeline2d import Pipeline2D, rebin_scan, scan_to_points
 from runtime.settings.deskew import DeskewSettings
 from runtime.settings.odometry import OdometrySettings
+from tests import product_params as pp
 from tests.test_icp_matcher import finite, raycast, room_world, scan_at
 
 
@@ -63,7 +64,7 @@ def test_gyro_deskew_removes_a_known_rotation() -> None:
     assert after < 0.01 and after < before / 10
     # and the scan matcher then finds the true pose (the stamp's), which the raw scan misleads
     ref = Reference.from_scan(still, normal_window=2)
-    m = Matcher(IcpParams(max_iterations=50))
+    m = pp.matcher(max_iterations=50)
     good = m.match(ref, finite(fixed), (0.0, 0.0, 0.0))
     bad = m.match(ref, finite(meas), (0.0, 0.0, 0.0))
     assert good.ok and abs(good.pose[2]) < math.radians(0.2) and math.hypot(*good.pose[:2]) < 0.01

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from algos import se2
-from algos.odometry import LaserOdometry, OdometryParams
+from algos.odometry import LaserOdometry
 from runtime import config as config_mod
 from runtime.messages import ImuSample, LaserScan, Odometry
 from runtime.pipeline2d import Pipeline2D, odometry_params
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.sections import ScoutConfig
+from tests import product_params as pp
 from tests.conftest import run_async
 from tests.test_icp_matcher import raycast, room_world, scan_at
 
@@ -32,7 +33,7 @@ def _path(n: int, dt: float = 0.1) -> np.ndarray:
 def test_odometry_tracks_a_synthetic_walk() -> None:
     world = room_world()
     poses = _path(120)
-    odo = LaserOdometry(OdometryParams(), initial_pose=poses[0])
+    odo = LaserOdometry(pp.odometry(), initial_pose=poses[0])
     est = []
     for k, p in enumerate(poses):
         e = odo.update(10.0 + 0.1 * k, scan_at(world, p, noise=0.005, seed=k))
@@ -49,7 +50,7 @@ def test_odometry_tracks_a_synthetic_walk() -> None:
 
 def test_keyframe_gating_distance_angle_and_count() -> None:
     world = room_world()
-    prm = OdometryParams(keyframe_distance=0.1, keyframe_angle=math.radians(5), keyframe_scans=10)
+    prm = pp.odometry(keyframe_distance=0.1, keyframe_angle=math.radians(5), keyframe_scans=10)
     still = LaserOdometry(prm)
     kfs = [still.update(float(k), scan_at(world, (0, 0, 0), noise=0.002, seed=k)).keyframe for k in range(31)]
     assert [i for i, f in enumerate(kfs) if f] == [0, 10, 20, 30]  # standing still: every 10 scans
@@ -64,7 +65,7 @@ def test_keyframe_gating_distance_angle_and_count() -> None:
 
 def test_submap_holds_the_configured_number_of_keyframes() -> None:
     world = room_world()
-    odo = LaserOdometry(OdometryParams(submap_keyframes=3, keyframe_scans=1))
+    odo = LaserOdometry(pp.odometry(submap_keyframes=3, keyframe_scans=1))
     for k in range(6):
         odo.update(float(k), scan_at(world, (0, 0, 0)))
     assert len(odo.keyframes) == 3 and odo.counters["keyframes"] == 6
@@ -73,7 +74,7 @@ def test_submap_holds_the_configured_number_of_keyframes() -> None:
 
 def test_wheel_odometry_prior_anchors_on_fresh_values() -> None:
     world = room_world()
-    odo = LaserOdometry(OdometryParams(hypothesis_retry_score=0.0))
+    odo = LaserOdometry(pp.odometry(hypothesis_retry_score=0.0))
     odo.update(0.0, scan_at(world, (0, 0, 0)), odom_pose=(5.0, 5.0, 0.0))
     odo.update(0.1, scan_at(world, (0.1, 0, 0)), odom_pose=(5.1, 5.0, 0.0))
     # odometry repeats (stale): the odometry guess is "no motion", constant velocity the alternative
@@ -86,7 +87,7 @@ def test_wheel_odometry_prior_anchors_on_fresh_values() -> None:
     g = odo.predict(0.3, odom_pose=(5.3, 5.0, 0.0))
     assert g[0][1] == "odometry"
     assert g[0][0][0] == pytest.approx(0.3, abs=0.01)
-    without = LaserOdometry()
+    without = LaserOdometry(pp.odometry())
     without.update(0.0, scan_at(world, (0, 0, 0)))
     assert [n for _, n in without.predict(0.1)] == ["constant_velocity"]
     assert [n for _, n in without.predict(0.1, prior_rotation=0.2)] == ["imu"]
@@ -95,7 +96,7 @@ def test_wheel_odometry_prior_anchors_on_fresh_values() -> None:
 
 def test_a_wrong_prior_is_overruled_by_a_clearly_better_guess() -> None:
     world = room_world()
-    odo = LaserOdometry(OdometryParams())
+    odo = LaserOdometry(pp.odometry())
     odo.update(0.0, scan_at(world, (0, 0, 0)), odom_pose=(0.0, 0.0, 0.0))
     odo.update(0.1, scan_at(world, (0.05, 0, 0)), odom_pose=(0.05, 0.0, 0.0))
     # the odometry claims a 0.5 rad turn that did not happen (a glitch); the scan moved on straight
@@ -108,7 +109,7 @@ def test_a_wrong_prior_is_overruled_by_a_clearly_better_guess() -> None:
 
 def test_failed_matches_keep_the_prior_and_add_no_keyframe() -> None:
     world = room_world()
-    odo = LaserOdometry(OdometryParams(keyframe_scans=1, failed_keyframe_after=3))
+    odo = LaserOdometry(pp.odometry(keyframe_scans=1, failed_keyframe_after=3))
     odo.update(0.0, scan_at(world, (0, 0, 0)))
     junk = np.full((361, 2), np.nan)
     junk[:5] = [[50.0, 50.0]] * 5

@@ -8,12 +8,14 @@ import math
 import numpy as np
 
 from algos import se2
-from algos.icp import Reference, transform_table
-from algos.odometry import LaserOdometry, OdometryParams
+from algos.icp_reference import Reference
+from algos.icp_table import transform_table
+from algos.odometry import LaserOdometry
 from runtime.messages import LaserScan
 from runtime.pipeline2d import Pipeline2D
 from runtime.settings.deskew import DeskewSettings
 from runtime.settings.odometry import OdometrySettings
+from tests import product_params as pp
 from tests.test_icp_matcher import raycast, room_world, scan_at
 
 
@@ -39,7 +41,7 @@ def _drift(odo: LaserOdometry, d) -> None:
 
 def _run(revisit: int):
     world = room_world()
-    prm = OdometryParams(keyframe_scans=1, submap_keyframes=3, revisit_keyframes=revisit, revisit_min_age=5,
+    prm = pp.odometry(keyframe_scans=1, submap_keyframes=3, revisit_keyframes=revisit, revisit_min_age=5,
                          revisit_spacing=0.05, revisit_radius=3.0)
     out_path = [(0.1 * k, -0.5, 0.0) for k in range(12)]  # walk out along x
     odo = LaserOdometry(prm, initial_pose=out_path[0])
@@ -73,7 +75,7 @@ def test_without_revisits_the_drift_stays() -> None:
 
 def test_revisit_ignores_keyframes_younger_than_min_age() -> None:
     world = room_world()
-    prm = OdometryParams(keyframe_scans=1, submap_keyframes=2, revisit_keyframes=5, revisit_min_age=1000,
+    prm = pp.odometry(keyframe_scans=1, submap_keyframes=2, revisit_keyframes=5, revisit_min_age=1000,
                          revisit_spacing=0.01)
     odo = LaserOdometry(prm, initial_pose=(0.0, -0.5, 0.0))
     _first_visit(odo, world, [(0.05 * k, -0.5, 0.0) for k in range(10)])
@@ -131,7 +133,7 @@ def test_pipeline_reports_the_pose_at_the_stamp_for_scans_with_beam_times() -> N
 def _drifted_return(**over) -> LaserOdometry:
     world = room_world()
     over.setdefault("revisit_gain_check", True)
-    prm = OdometryParams(keyframe_scans=1, submap_keyframes=3, revisit_keyframes=5, revisit_min_age=5,
+    prm = pp.odometry(keyframe_scans=1, submap_keyframes=3, revisit_keyframes=5, revisit_min_age=5,
                          revisit_spacing=0.05, revisit_radius=3.0, **over)
     out_path = [(0.1 * k, -0.5, 0.0) for k in range(12)]
     odo = LaserOdometry(prm, initial_pose=out_path[0])

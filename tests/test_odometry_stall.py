@@ -10,6 +10,7 @@ import numpy as np
 
 from algos import se2
 from algos.odometry import LaserOdometry, OdometryParams
+from tests import product_params as pp
 from tests.test_icp_matcher import room_world, scan_at
 
 
@@ -32,11 +33,11 @@ def _walk(params: OdometryParams) -> tuple:
 
 
 def test_compressed_stamps_do_not_inflate_the_twist() -> None:
-    worst, vmax, odo = _walk(OdometryParams())
+    worst, vmax, odo = _walk(pp.odometry())
     assert worst < 0.05
     assert vmax < 1.0  # the walk's 0.5 m/s, not 0.05 m / 3 ms
     # without the interval floor the same stamps give ~17 m/s; the cap holds it at max_speed
-    _, vmax_capped, odo2 = _walk(OdometryParams(min_twist_dt=0.0, max_speed=2.0))
+    _, vmax_capped, odo2 = _walk(pp.odometry(min_twist_dt=0.0, max_speed=2.0))
     assert vmax_capped <= 2.0 + 1e-9 and odo2.counters.get("twist_capped", 0) > 0
-    _, vmax_raw, _ = _walk(OdometryParams(min_twist_dt=0.0, max_speed=0.0, max_turn_rate=0.0))
+    _, vmax_raw, _ = _walk(pp.odometry(min_twist_dt=0.0, max_speed=0.0, max_turn_rate=0.0))
     assert vmax_raw > 5.0  # what the bound is there for

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, List
 
+from algos.imu import STANDARD_GRAVITY
 from runtime.settings.base import Section, doc
 
 
@@ -49,6 +50,9 @@ class ImuSettings(Section, frozen=True, kw_only=True):
         float, doc("gravity corrects attitude only when | |a| - g | is below this", "m/s²", gt=0)
     ] = 1.0
     max_dt: Annotated[float, doc("longest gap between samples integrated as is (longer ones are clipped)", "s", gt=0)] = 0.1
+    gravity: Annotated[
+        float, doc("local gravity: the specific force at rest (stillness test, attitude correction)", "m/s²", gt=0)
+    ] = STANDARD_GRAVITY
 
     def check(self) -> List[str]:
         problems = []

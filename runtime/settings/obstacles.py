@@ -57,6 +57,10 @@ class ObstacleSettings(Section, frozen=True, kw_only=True):
     ] = False
     cloud_min_height: Annotated[float, doc("lowest point kept from the cloud, base_link z", "m")] = 0.05
     cloud_max_height: Annotated[float, doc("highest point kept from the cloud, base_link z", "m")] = 1.0
+    cloud_angle_min: Annotated[
+        float, doc("first bearing of the flattened scan (its beams start here)", "rad", ge=-math.pi, le=math.pi)
+    ] = -math.pi
+    cloud_angle_max: Annotated[float, doc("last bearing of the flattened scan", "rad", ge=-math.pi, le=math.pi)] = math.pi
     cloud_angle_increment: Annotated[float, doc("beam spacing of the flattened scan", "rad", gt=0, le=0.2)] = math.radians(0.5)
     cloud_range_min: Annotated[float, doc("nearest planar range kept from the cloud", "m", ge=0)] = 0.1
     cloud_range_max: Annotated[float, doc("farthest planar range kept from the cloud", "m", gt=0)] = 40.0
@@ -73,6 +77,8 @@ class ObstacleSettings(Section, frozen=True, kw_only=True):
             out.append("max_range: must be > min_range")
         if self.cloud_max_height < self.cloud_min_height:
             out.append("cloud_max_height: must be >= cloud_min_height")
+        if self.cloud_angle_max <= self.cloud_angle_min:
+            out.append("cloud_angle_max: must be > cloud_angle_min")
         if self.cloud_range_max <= self.cloud_range_min:
             out.append("cloud_range_max: must be > cloud_range_min")
         return out

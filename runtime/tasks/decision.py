@@ -34,11 +34,13 @@ from typing import TYPE_CHECKING, Any, Dict, List, Optional
 from algos.decision import Action, DriveDecision, Policy, Ramp
 from runtime.control import CommandError
 from runtime.messages import DriveCommand, ObstacleState
+from runtime.settings.convert import to_params
 from runtime.stats import Window
 from runtime.supervisor import ORDER_MOTOR, TaskSpec, TaskState
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
+    from runtime.settings.decision import DecisionSettings
 
 log = logging.getLogger("scout.decision")
 
@@ -67,6 +69,20 @@ def state_for(app: "App") -> Optional["DecisionState"]:
     return _STATES.get(app)
 
 
+def drive_decision(c: "DecisionSettings") -> DriveDecision:
+    """The decision core of a ``[decision]`` section (policy, ramp, limits, start mode)."""
+    policy = Policy.from_strings({"CRITICAL": c.critical, "MODERATE": c.moderate, "FRIENDLY": c.friendly, "CLEAR": c.clear})
+    ramp = to_params(c, Ramp, names={"accel": "accel_limit", "decel": "decel_limit"})
+    return to_params(
+        c,
+        DriveDecision,
+        names={"max_manual_speed": "manual_max_speed"},
+        policy=policy,
+        ramp=ramp,
+        mode="hold" if c.start_mode == "hold" else "auto",
+    )
+
+
 class DecisionState:
     """Everything the task keeps across restarts (mode survives a crash; the ramp restarts at 0)."""
 
@@ -74,15 +90,7 @@ class DecisionState:
         c = app.cfg.decision
         self.app = app
         self.cfg = c
-        policy = Policy.from_strings(
-            {"CRITICAL": c.critical, "MODERATE": c.moderate, "FRIENDLY": c.friendly, "CLEAR": c.clear}
-        )
-        self.core = DriveDecision(
-            policy=policy,
-            ramp=Ramp(accel=c.accel_limit, decel=c.decel_limit),
-            mode="hold" if c.start_mode == "hold" else "auto",
-            max_manual_speed=c.manual_max_speed,
-        )
+        self.core = drive_decision(c)
         self.last_obs: Optional[ObstacleState] = None
         self.last_cmd: Optional[DriveCommand] = None
         self.last_update = time.monotonic()

@@ -23,11 +23,13 @@ from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 from algos.imu import ImuEstimator, ImuFilterParams, RotationHistory, rpy_from_quat, rpy_matrix
 from runtime.messages import ImuSample
+from runtime.settings.convert import to_params
 from runtime.stats import RateMeter, Window
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
+    from runtime.settings.imu import ImuSettings
 
 TOPIC_IN = "imu"
 TOPIC_OUT = "imu.corrected"
@@ -48,20 +50,9 @@ def rotation_history(app: "App", device: str = "") -> Optional[RotationHistory]:
     return st.history(device) if st is not None else None
 
 
-def params_from_settings(s: Any) -> ImuFilterParams:
-    return ImuFilterParams(
-        still_window=s.still_window,
-        still_gyro_std=s.still_gyro_std,
-        still_accel_std=s.still_accel_std,
-        still_gravity_tol=s.still_gravity_tol,
-        still_rate_max=s.still_rate_max,
-        initial_rate_max=s.initial_rate_max,
-        bias_tau=s.bias_tau,
-        zero_rate_when_still=s.zero_rate_when_still,
-        kp=s.kp,
-        accel_gate=s.accel_gate,
-        max_dt=s.max_dt,
-    )
+def params_from_settings(s: "ImuSettings") -> ImuFilterParams:
+    """The estimator parameters of an ``[imu]`` section."""
+    return to_params(s, ImuFilterParams)
 
 
 class DeviceTrack:

@@ -26,8 +26,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple
 
 from algos.cloud_to_scan import CloudToScanParams, cloud_to_scan
-from algos.obstacles import Classification, Footprint, Hysteresis, ObstacleParams, classify_scan, worst
+from algos.obstacles import Classification, Hysteresis, ObstacleParams, classify_scan, worst
 from runtime.messages import LaserScan, ObstacleCluster, ObstacleState, PointCloud
+from runtime.settings.convert import to_params
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
 from runtime.tasks.decision import motor_devices, travel_direction
 
@@ -39,20 +40,8 @@ log = logging.getLogger("scout.obstacles")
 
 
 def params_from(c: "ObstacleSettings") -> ObstacleParams:
-    return ObstacleParams(
-        footprint=Footprint(c.footprint_length, c.footprint_width, c.footprint_center_x),
-        critical_radius=c.critical_radius,
-        moderate_radius=c.moderate_radius,
-        friendly_radius=c.friendly_radius,
-        min_range=c.min_range,
-        max_range=c.max_range,
-        smooth_window=c.smooth_window,
-        cluster_alpha=c.cluster_alpha,
-        cluster_r_max=c.cluster_r_max,
-        min_points=c.min_points,
-        max_missing_beams=c.max_missing_beams,
-        sector_half_angle=c.sector_half_angle,
-    )
+    """The classifier parameters of an ``[obstacles]`` section."""
+    return to_params(c, ObstacleParams)
 
 
 @dataclass
@@ -186,17 +175,9 @@ async def _run_obstacles(app: "App", mon: ObstacleMonitor, state: TaskState) -> 
         sub.close()
 
 
-def _cloud_params(c: "ObstacleSettings") -> CloudToScanParams:
-    return CloudToScanParams(
-        min_height=c.cloud_min_height,
-        max_height=c.cloud_max_height,
-        angle_min=-math.pi,
-        angle_max=math.pi,
-        angle_increment=c.cloud_angle_increment,
-        range_min=c.cloud_range_min,
-        range_max=c.cloud_range_max,
-        origin=(c.cloud_origin_x, c.cloud_origin_y),
-    )
+def cloud_params(c: "ObstacleSettings") -> CloudToScanParams:
+    """The cloud-to-scan parameters of an ``[obstacles]`` section (its ``cloud_*`` fields)."""
+    return to_params(c, CloudToScanParams, prefix="cloud_", origin=(c.cloud_origin_x, c.cloud_origin_y))
 
 
 def flatten(cloud: PointCloud, p: CloudToScanParams, scan_time: float = 0.0) -> LaserScan:
@@ -220,7 +201,7 @@ def flatten(cloud: PointCloud, p: CloudToScanParams, scan_time: float = 0.0) -> 
 
 
 async def _run_cloud_to_scan(app: "App", state: TaskState) -> None:
-    p = _cloud_params(app.cfg.obstacles)
+    p = cloud_params(app.cfg.obstacles)
     sub = app.bus.subscribe("cloud", "cloud-to-scan", depth=app.cfg.bus.sensor_depth, policy="latest")
     last_stamp: Dict[str, float] = {}
     try:

@@ -1,0 +1,72 @@
+"""Algorithm parameters with the product's defaults, for tests.
+
+Why: the parameter classes in algos/ have no defaults; the product builds them from the settings
+structs (runtime/settings/) through :func:`runtime.settings.convert.to_params`. These helpers build
+them the same way from the default settings, so an algorithm test runs on what ``scout`` runs, and a
+test that needs another value names it: ``icp(max_iterations=50)``, ``odometry(icp=icp(...))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+from algos.cloud_to_scan import CloudToScanParams
+from algos.decision import DriveDecision, Ramp
+from algos.icp import IcpParams, Matcher
+from algos.imu import ImuFilterParams
+from algos.obstacles import Footprint, ObstacleParams
+from algos.odometry import OdometryParams
+from runtime.pipeline2d import icp_params, odometry_params
+from runtime.settings.decision import DecisionSettings
+from runtime.settings.imu import ImuSettings
+from runtime.settings.obstacles import ObstacleSettings
+from runtime.settings.odometry import OdometrySettings
+from runtime.tasks.decision import drive_decision
+from runtime.tasks.imu import params_from_settings
+from runtime.tasks.obstacles import cloud_params, params_from
+
+
+def icp(**overrides: Any) -> IcpParams:
+    """``[odometry.icp]`` defaults, with ``overrides``."""
+    return replace(icp_params(OdometrySettings()), **overrides)
+
+
+def matcher(**overrides: Any) -> Matcher:
+    """A matcher on the ``[odometry.icp]`` defaults, with ``overrides``."""
+    return Matcher(icp(**overrides))
+
+
+def odometry(**overrides: Any) -> OdometryParams:
+    """``[odometry]`` defaults, with ``overrides`` (``icp=icp(...)`` for the matcher's)."""
+    return replace(odometry_params(OdometrySettings()), **overrides)
+
+
+def obstacles(**overrides: Any) -> ObstacleParams:
+    """``[obstacles]`` defaults, with ``overrides`` (``footprint=footprint(...)``)."""
+    return replace(params_from(ObstacleSettings()), **overrides)
+
+
+def footprint(**overrides: Any) -> Footprint:
+    """The ``[obstacles]`` default footprint, with ``overrides``."""
+    return replace(params_from(ObstacleSettings()).footprint, **overrides)
+
+
+def cloud(**overrides: Any) -> CloudToScanParams:
+    """``[obstacles]`` ``cloud_*`` defaults, with ``overrides``."""
+    return replace(cloud_params(ObstacleSettings()), **overrides)
+
+
+def imu(**overrides: Any) -> ImuFilterParams:
+    """``[imu]`` defaults, with ``overrides``."""
+    return replace(params_from_settings(ImuSettings()), **overrides)
+
+
+def decision(**overrides: Any) -> DriveDecision:
+    """A decision core on the ``[decision]`` defaults, with ``overrides`` (``ramp=ramp(...)``)."""
+    return replace(drive_decision(DecisionSettings()), **overrides)
+
+
+def ramp(**overrides: Any) -> Ramp:
+    """The ``[decision]`` default ramp, with ``overrides``."""
+    return replace(drive_decision(DecisionSettings()).ramp, **overrides)
