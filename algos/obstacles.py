@@ -290,9 +290,10 @@ def classify_scan(
 class Hysteresis:
     """Enter a more severe level at once; leave towards a calmer one only after ``clear_scans``
     consecutive scans that are all calmer than the current level. It then drops to the most severe
-    level seen during those scans, so it never skips below what the recent scans showed."""
+    level seen during those scans, so it never skips below what the recent scans showed.
+    ``clear_scans`` comes from the ``[obstacles]`` settings; the other fields are state."""
 
-    clear_scans: int = 3
+    clear_scans: int
     level: str = "CLEAR"
     _calm: int = 0
     _worst_calm: int = 0

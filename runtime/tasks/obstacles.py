@@ -79,7 +79,7 @@ class ObstacleMonitor:
             return None
         src = self.sources.get(scan.device)
         if src is None:
-            src = self.sources[scan.device] = _Source(Hysteresis(self.cfg.clear_scans))
+            src = self.sources[scan.device] = _Source(to_params(self.cfg, Hysteresis))
         if direction != src.direction:
             # Another sector: the calm history of the old one says nothing about it.
             src.hysteresis.reset("CLEAR")
