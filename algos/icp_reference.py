@@ -272,10 +272,10 @@ class Reference:
     def from_scan(
         cls,
         points: np.ndarray,
-        max_segment_length: float = 0.5,
-        normal_window: int = 0,
-        max_flatness: float = 0.3,
-        segment_range_factor: float = 0.0,
+        max_segment_length: float,
+        normal_window: int,
+        max_flatness: float,
+        segment_range_factor: float,
     ) -> "Reference":
         """From one scan's ordered points (NaN rows for no return; no segment bridges them)."""
         return cls(build_table(points, max_segment_length, normal_window, max_flatness, segment_range_factor), ordered=True)

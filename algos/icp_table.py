@@ -111,10 +111,10 @@ def _fit_lines(
 
 def build_table(
     points: np.ndarray,
-    max_segment_length: float = 0.5,
-    normal_window: int = 0,
-    max_flatness: float = 0.3,
-    segment_range_factor: float = 0.0,
+    max_segment_length: float,
+    normal_window: int,
+    max_flatness: float,
+    segment_range_factor: float,
     stride: int = 1,
 ) -> np.ndarray:
     """The per-point table of one ordered scan (``(N, 2)``, NaN rows for beams without return).

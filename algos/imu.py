@@ -432,7 +432,7 @@ class RotationHistory:
     batch queries are a ``searchsorted`` on a view: amortised O(1) per add, no per-query copies.
     """
 
-    def __init__(self, capacity: int = 2048, max_extrapolation: float = 0.05, max_dt: float = 0.1) -> None:
+    def __init__(self, capacity: int, max_extrapolation: float, max_dt: float) -> None:
         if capacity < 2:
             raise ValueError("capacity must be >= 2")
         self.capacity = capacity

@@ -14,7 +14,7 @@ from typing import Any
 from algos.cloud_to_scan import CloudToScanParams
 from algos.decision import DriveDecision, Ramp
 from algos.icp import IcpParams, Matcher
-from algos.imu import ImuFilterParams
+from algos.imu import ImuFilterParams, RotationHistory
 from algos.obstacles import Footprint, ObstacleParams
 from algos.odometry import OdometryParams
 from runtime.pipeline2d import icp_params, odometry_params
@@ -30,6 +30,23 @@ from runtime.tasks.obstacles import cloud_params, params_from
 def icp(**overrides: Any) -> IcpParams:
     """``[odometry.icp]`` defaults, with ``overrides``."""
     return replace(icp_params(OdometrySettings()), **overrides)
+
+
+def table(**overrides: Any) -> dict:
+    """The ``[odometry]`` point-table knobs (``build_table`` / ``Reference.from_scan`` keywords), with
+    ``overrides``."""
+    o = OdometrySettings()
+    out = dict(
+        max_segment_length=o.max_segment_length,
+        normal_window=o.normal_window,
+        max_flatness=o.max_flatness,
+        segment_range_factor=o.segment_range_factor,
+    )
+    unknown = set(overrides) - set(out)
+    if unknown:
+        raise TypeError(f"not a table knob: {sorted(unknown)}")
+    out.update(overrides)
+    return out
 
 
 def matcher(**overrides: Any) -> Matcher:
@@ -60,6 +77,15 @@ def cloud(**overrides: Any) -> CloudToScanParams:
 def imu(**overrides: Any) -> ImuFilterParams:
     """``[imu]`` defaults, with ``overrides``."""
     return replace(params_from_settings(ImuSettings()), **overrides)
+
+
+def rotation_history(capacity: int = 2048, **overrides: Any) -> RotationHistory:
+    """A rotation history with the ``[imu]`` defaults (``max_extrapolation``, ``max_dt``), with
+    ``overrides``; ``capacity`` is the test's buffer size."""
+    s = ImuSettings()
+    kw = dict(max_extrapolation=s.max_extrapolation, max_dt=s.max_dt)
+    kw.update(overrides)
+    return RotationHistory(capacity=capacity, **kw)
 
 
 def decision(**overrides: Any) -> DriveDecision:

@@ -83,7 +83,7 @@ def err(a, b) -> Tuple[float, float]:
 @pytest.mark.parametrize("truth", [(0.3, -0.2, 0.1), (-0.15, 0.25, -0.2), (0.05, 0.0, 0.0)])
 def test_exact_recovery_of_known_transforms(window: int, truth) -> None:
     world = room_world()
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=window)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=window))
     pts = finite(scan_at(world, truth))
     res = pp.matcher(max_iterations=50, degeneracy_threshold=0.0).match(ref, pts, (0, 0, 0))
     assert res.ok and res.converged
@@ -95,7 +95,7 @@ def test_exact_recovery_of_known_transforms(window: int, truth) -> None:
 def test_recovery_with_noise_and_missing_returns() -> None:
     world = room_world()
     truth = (0.2, 0.1, 0.08)
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0), noise=0.01, seed=1), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0), noise=0.01, seed=1), **pp.table(normal_window=2))
     pts = finite(scan_at(world, truth, noise=0.01, drop=0.3, seed=2))
     res = pp.matcher(max_iterations=50).match(ref, pts, (0, 0, 0))
     assert res.ok
@@ -109,7 +109,7 @@ def test_degenerate_corridor_keeps_the_prior_along_it() -> None:
     world = corridor_world()
     truth = (0.4, 0.05, 0.02)  # moved along the corridor: the scan cannot see it
     guess = (0.1, 0.0, 0.0)  # the prior says 0.1 m
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=2))
     pts = finite(scan_at(world, truth))
     res = pp.matcher(max_iterations=50, degeneracy_threshold=0.03).match(ref, pts, guess)
     assert res.ok
@@ -127,7 +127,7 @@ def test_degenerate_corridor_keeps_the_prior_along_it() -> None:
 
 def test_prior_information_holds_unconstrained_directions() -> None:
     world = corridor_world()
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=2))
     pts = finite(scan_at(world, (0.4, 0.05, 0.0)))
     guess = (0.2, 0.0, 0.0)
     info = np.diag([1e-2, 1e-2, 1e-2])  # weak: any real constraint wins
@@ -139,7 +139,7 @@ def test_prior_information_holds_unconstrained_directions() -> None:
 
 def test_iteration_cap_and_convergence() -> None:
     world = room_world()
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=2))
     pts = finite(scan_at(world, (0.3, 0.2, 0.15)))
     one = pp.matcher(max_iterations=1).match(ref, pts, (0, 0, 0))
     assert one.iterations == 1 and not one.converged
@@ -152,7 +152,7 @@ def test_iteration_cap_and_convergence() -> None:
 
 def test_gate_limits_correspondences() -> None:
     world = room_world()
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=2))
     pts = finite(scan_at(world, (0.0, 0.0, 0.0)))
     far = pts + np.array([0.0, 0.0])
     far = np.vstack([far, far[:50] * 3.0 + 40.0])  # 50 points tens of metres from anything
@@ -164,7 +164,7 @@ def test_gate_limits_correspondences() -> None:
 def test_trimming_rejects_clutter() -> None:
     world = room_world()
     truth = (0.15, -0.1, 0.05)
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=2))
     pts = finite(scan_at(world, truth))
     rng = np.random.default_rng(5)
     k = pts.shape[0] // 4
@@ -184,7 +184,7 @@ def test_trimming_rejects_clutter() -> None:
 
 def test_max_correction_and_too_few_points_fail_cleanly() -> None:
     world = room_world()
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0)), **pp.table(normal_window=2))
     pts = finite(scan_at(world, (0.3, 0.0, 0.0)))
     res = pp.matcher(max_iterations=50, max_correction_xy=0.1).match(ref, pts, (0, 0, 0))
     assert not res.ok and res.reason == "max_correction"
@@ -197,7 +197,7 @@ def test_max_correction_and_too_few_points_fail_cleanly() -> None:
 
 def test_walking_search_agrees_with_full_search_on_small_motion() -> None:
     world = room_world()
-    ref = Reference.from_scan(scan_at(world, (0, 0, 0), n=721), normal_window=2)
+    ref = Reference.from_scan(scan_at(world, (0, 0, 0), n=721), **pp.table(normal_window=2))
     pts = finite(scan_at(world, (0.02, 0.01, 0.005), n=721))
     full = pp.matcher(max_iterations=40, full_search_iterations=40).match(ref, pts, (0, 0, 0))
     walk = pp.matcher(max_iterations=40, full_search_iterations=2, walk_below=0.01).match(ref, pts, (0, 0, 0))
@@ -217,7 +217,7 @@ def test_segments_break_at_depth_jumps_and_scale_with_range() -> None:
 def test_tables_move_with_the_pose_and_concatenate() -> None:
     world = room_world()
     a = scan_at(world, (0, 0, 0))
-    t = build_table(a, normal_window=2)
+    t = build_table(a, **pp.table(normal_window=2))
     pose = (1.0, -2.0, 0.7)
     moved = transform_table(t, pose)
     assert np.allclose(moved[:, :2], se2.transform_points(pose, t[:, :2]))
@@ -235,8 +235,8 @@ def test_tables_move_with_the_pose_and_concatenate() -> None:
 
 def test_thinned_table_keeps_lines_and_neighbours() -> None:
     a = scan_at(room_world(), (0, 0, 0), n=1441)
-    full = build_table(a, normal_window=2)
-    thin = build_table(a, normal_window=2, stride=4)
+    full = build_table(a, **pp.table(normal_window=2))
+    thin = build_table(a, **pp.table(normal_window=2), stride=4)
     assert thin.shape[0] == -(-full.shape[0] // 4)
     assert np.allclose(thin[:, :2], full[::4, :2])
     # a kept row's next neighbour is the next kept row (or none)
@@ -252,7 +252,7 @@ def test_bad_inputs_raise() -> None:
         pp.icp(outliers_max_perc=0.0)
     with pytest.raises(ValueError):
         Reference(np.zeros((1, 10)))
-    ref = Reference.from_scan(scan_at(room_world(), (0, 0, 0)))
+    ref = Reference.from_scan(scan_at(room_world(), (0, 0, 0)), **pp.table())
     with pytest.raises(ValueError):
         pp.matcher().match(ref, finite(scan_at(room_world(), (0, 0, 0))), (0, 0, 0), weights=np.ones(3))
 
@@ -268,7 +268,7 @@ def test_bearing_search_equals_kdtree(fov_deg: float, window: int) -> None:
     r, a = raycast(room_world(), (0.3, 0.2, 0.4), n, fov=fov - (fov / n if fov_deg == 360.0 else 0.0))
     rng = np.random.default_rng(7)
     r[rng.random(n) < 0.1] = np.inf  # missing returns
-    ref = Reference.from_scan(scan_points(r, a), normal_window=window)
+    ref = Reference.from_scan(scan_points(r, a), **pp.table(normal_window=window))
     assert ref.ordered is not None
     checked = 0
     for _ in range(20):

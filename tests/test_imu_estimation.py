@@ -53,7 +53,7 @@ def run(est: ImuEstimator, hist: RotationHistory, stream) -> None:
 def test_still_segment_removes_constant_gyro_offset(zero_when_still: bool) -> None:
     bias = (0.012, -0.02, math.radians(2.0))  # 2 °/s on yaw would be 120 °/min uncorrected
     est = ImuEstimator(pp.imu(zero_rate_when_still=zero_when_still))
-    hist = RotationHistory(capacity=20000)
+    hist = pp.rotation_history(capacity=20000)
     run(est, hist, still_stream(10.0, bias))  # 10 s of stillness
     assert est.still and est.bias_valid
     # The bias estimate itself is good to well below 0.5 °/min (1.45e-4 rad/s) on yaw.
@@ -70,7 +70,7 @@ def test_still_segment_removes_constant_gyro_offset(zero_when_still: bool) -> No
 def test_bias_learnt_at_rest_keeps_a_known_turn_accurate() -> None:
     bias = (0.004, -0.006, math.radians(1.5))
     est = ImuEstimator(pp.imu())
-    hist = RotationHistory(capacity=20000)
+    hist = pp.rotation_history(capacity=20000)
     run(est, hist, still_stream(10.0, bias))
     # Then a 90° turn in 2 s with a raised-cosine rate profile, then rest again.
     rng = np.random.default_rng(3)
@@ -97,7 +97,7 @@ def test_steady_turn_is_not_mistaken_for_rest() -> None:
     assert est.bias == (0.0, 0.0, 0.0)
     # Once a bias is known, even a slow steady turn (0.05 rad/s ≈ 2.9 °/s) is motion.
     est2 = ImuEstimator(pp.imu())
-    run(est2, RotationHistory(), still_stream(3.0, (0.0, 0.0, 0.01)))
+    run(est2, pp.rotation_history(), still_stream(3.0, (0.0, 0.0, 0.01)))
     assert est2.bias_valid
     b = est2.bias
     for k in range(300):
@@ -162,7 +162,7 @@ def test_zero_yaw_and_reset_bias() -> None:
     assert est.rpy[2] == pytest.approx(1.0, abs=0.02)
     est.zero_yaw()
     assert est.rpy[2] == pytest.approx(0.0, abs=1e-9)
-    run(est, RotationHistory(), still_stream(3.0, (0.01, 0.0, 0.0), t0=2.0))
+    run(est, pp.rotation_history(), still_stream(3.0, (0.01, 0.0, 0.0), t0=2.0))
     assert est.bias_valid
     est.reset_bias()
     assert est.bias == (0.0, 0.0, 0.0) and not est.bias_valid
@@ -186,7 +186,7 @@ def fill(hist: RotationHistory, rate_fn, t0: float, t1: float, hz: float = 100.0
 
 
 def test_constant_rate_yaw_and_rotation() -> None:
-    h = RotationHistory(capacity=1000)
+    h = pp.rotation_history(capacity=1000)
     fill(h, lambda t: (0.0, 0.0, 1.0), 0.0, 2.0)
     assert h.yaw_between(0.5, 1.5) == pytest.approx(1.0, abs=1e-9)
     assert h.yaw_between(0.503, 1.2571) == pytest.approx(0.7541, abs=1e-9)  # between samples
@@ -197,7 +197,7 @@ def test_constant_rate_yaw_and_rotation() -> None:
 
 def test_non_commuting_rotations_compose_in_body_frame() -> None:
     # 90° about body z in [0, 1), then 90° about body x in [1, 2): R = Rz(90) Rx(90).
-    h = RotationHistory(capacity=1000)
+    h = pp.rotation_history(capacity=1000)
     w = math.pi / 2
     fill(h, lambda t: (0.0, 0.0, w) if t <= 1.0 + 1e-9 else (w, 0.0, 0.0), 0.0, 2.0)
     expect = rz(w) @ rpy_matrix(w, 0.0, 0.0)
@@ -208,7 +208,7 @@ def test_non_commuting_rotations_compose_in_body_frame() -> None:
 
 
 def test_vectorised_queries_match_scalar_ones() -> None:
-    h = RotationHistory(capacity=1000)
+    h = pp.rotation_history(capacity=1000)
     fill(h, lambda t: (0.2 * math.sin(3 * t), -0.1, 1.5 * math.cos(t)), 0.0, 3.0)
     times = np.linspace(0.2, 2.9, 37)
     rs = h.rotations_between(0.2, times)
@@ -225,7 +225,7 @@ def test_yaw_is_about_gravity_when_tilted() -> None:
     # Body pitched by 30°: a turn about the world vertical shows on both body x and z.
     pitch = math.radians(30)
     up = rpy_matrix(0, pitch, 0).T @ np.array([0, 0, 1.0])
-    h = RotationHistory()
+    h = pp.rotation_history()
     for k in range(101):
         w = 1.0 * up  # rotating about the vertical at 1 rad/s
         h.add(k * 0.01, w, up)
@@ -233,7 +233,7 @@ def test_yaw_is_about_gravity_when_tilted() -> None:
 
 
 def test_history_is_bounded_and_clamps_outside() -> None:
-    h = RotationHistory(capacity=100, max_extrapolation=0.05)
+    h = pp.rotation_history(capacity=100, max_extrapolation=0.05)
     fill(h, lambda t: (0.0, 0.0, 1.0), 0.0, 10.0)
     assert len(h) == 100
     a, b = h.span()
@@ -250,7 +250,7 @@ def test_history_is_bounded_and_clamps_outside() -> None:
 
 def test_history_empty_raises() -> None:
     with pytest.raises(ValueError):
-        RotationHistory().yaw_between(0.0, 1.0)
+        pp.rotation_history().yaw_between(0.0, 1.0)
 
 
 def test_quaternion_helpers_roundtrip() -> None:

@@ -63,7 +63,7 @@ def test_gyro_deskew_removes_a_known_rotation() -> None:
     assert before > 0.05  # 17° of turn during the scan bends the room by decimetres
     assert after < 0.01 and after < before / 10
     # and the scan matcher then finds the true pose (the stamp's), which the raw scan misleads
-    ref = Reference.from_scan(still, normal_window=2)
+    ref = Reference.from_scan(still, **pp.table(normal_window=2))
     m = pp.matcher(max_iterations=50)
     good = m.match(ref, finite(fixed), (0.0, 0.0, 0.0))
     bad = m.match(ref, finite(meas), (0.0, 0.0, 0.0))

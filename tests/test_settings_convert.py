@@ -113,6 +113,7 @@ PAIRS = [
             "device": "which device is the primary one",
             "depth": "the task's mailbox",
             "history": "the task's RotationHistory length",
+            "max_extrapolation": "the task's RotationHistory extrapolation bound",
         },
     ),
     Pair(

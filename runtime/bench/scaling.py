@@ -209,7 +209,7 @@ def matching_scaling(beam_counts: List[int], matches: int) -> Dict[str, Any]:
                 ref_pts, pts, rel = scenes[beams][i]
                 q = pts[np.isfinite(pts[:, 0])]
                 c0 = time.thread_time()
-                ref = Reference.from_scan(ref_pts, s.max_segment_length, s.normal_window, s.max_flatness)
+                ref = Reference.from_scan(ref_pts, s.max_segment_length, s.normal_window, s.max_flatness, s.segment_range_factor)
                 c1 = time.thread_time()
                 res = matcher.match(ref, q, rel + err0)
                 c2 = time.thread_time()

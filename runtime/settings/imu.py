@@ -50,6 +50,7 @@ class ImuSettings(Section, frozen=True, kw_only=True):
         float, doc("gravity corrects attitude only when | |a| - g | is below this", "m/s²", gt=0)
     ] = 1.0
     max_dt: Annotated[float, doc("longest gap between samples integrated as is (longer ones are clipped)", "s", gt=0)] = 0.1
+    max_extrapolation: Annotated[float, doc("how far past the newest IMU sample a rotation query (deskew) extrapolates at its rate; later queries are held", "s", ge=0)] = 0.05
     gravity: Annotated[
         float, doc("local gravity: the specific force at rest (stillness test, attitude correction)", "m/s²", gt=0)
     ] = STANDARD_GRAVITY

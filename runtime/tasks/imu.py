@@ -58,11 +58,16 @@ def params_from_settings(s: "ImuSettings") -> ImuFilterParams:
 class DeviceTrack:
     """Estimation state of one IMU device."""
 
-    def __init__(self, name: str, params: ImuFilterParams, history_s: float, mounting: Optional[Sequence[float]]) -> None:
+    def __init__(
+        self, name: str, params: ImuFilterParams, history_s: float, max_extrapolation: float,
+        mounting: Optional[Sequence[float]],
+    ) -> None:
         self.name = name
         self.est = ImuEstimator(params)
         # Capacity for the history length at up to 200 Hz.
-        self.hist = RotationHistory(capacity=max(64, int(history_s * 200)), max_dt=params.max_dt)
+        self.hist = RotationHistory(
+            capacity=max(64, int(history_s * 200)), max_extrapolation=max_extrapolation, max_dt=params.max_dt
+        )
         self.r: Optional[Tuple[Tuple[float, ...], ...]] = None
         if mounting is not None and any(abs(v) > 0 for v in mounting):
             m = rpy_matrix(*mounting)
@@ -149,7 +154,9 @@ class ImuState:
         if tr is None:
             dcfg = self.app.cfg.devices.get(device)
             mounting = getattr(dcfg, "mounting_rpy", None) if dcfg is not None else None
-            tr = self.tracks[device] = DeviceTrack(device, self.params, self.settings.history, mounting)
+            tr = self.tracks[device] = DeviceTrack(
+                device, self.params, self.settings.history, self.settings.max_extrapolation, mounting
+            )
             if not self.primary:
                 self.primary = device
         return tr
