@@ -87,3 +87,77 @@ def test_execstart_line_starts_against_sim_config(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+# -- sandbox (systemd/HARDENING.md) -----------------------------------------------------------------
+
+EXPOSURE_LIMIT = 3.5  # issue 14 item 12: at most 3.5 ("OK"); the shipped unit measures 1.4 on systemd 252
+
+
+def test_unit_has_the_sandbox_settings():
+    """Each setting HARDENING.md counts on is there with its value (runs without systemd)."""
+    s = {k: " ".join(v) for k, v in _settings().items()}
+    want = {
+        "CapabilityBoundingSet": "", "AmbientCapabilities": "", "PrivateMounts": "yes",
+        "ProtectKernelModules": "yes", "ProtectKernelTunables": "yes", "ProtectKernelLogs": "yes",
+        "ProtectControlGroups": "yes", "ProtectClock": "yes", "ProtectHostname": "yes",
+        "ProtectProc": "invisible", "RestrictNamespaces": "yes", "RestrictRealtime": "yes",
+        "RestrictSUIDSGID": "yes", "RemoveIPC": "yes", "LockPersonality": "yes",
+        "MemoryDenyWriteExecute": "yes", "SystemCallArchitectures": "native",
+        "SystemCallErrorNumber": "EPERM", "IPAddressDeny": "any", "UMask": "0007",
+    }
+    assert {k: s.get(k) for k in want} == want
+    assert _settings()["SystemCallFilter"] == ["@system-service", "~@privileged @resources"]
+    assert set(s["RestrictAddressFamilies"].split()) == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK"}
+    # Left out on purpose (HARDENING.md says why): each would cut Scout off from its devices or data.
+    for key in ("PrivateDevices", "PrivateNetwork", "PrivateUsers", "ProcSubset", "DynamicUser"):
+        assert key not in s, key
+
+
+def test_ip_allow_list_covers_the_sensor_defaults():
+    """The sensors' default addresses (and the Livox discovery broadcast) pass IPAddressAllow=."""
+    import ipaddress
+
+    import msgspec
+
+    from runtime import registry
+
+    allowed = []
+    for entry in " ".join(_settings()["IPAddressAllow"]).split():
+        allowed += (["127.0.0.0/8", "::1/128"] if entry == "localhost" else [entry])
+    nets = [ipaddress.ip_network(a) for a in allowed]
+
+    def default(type_name, field):
+        cfg = registry.device(type_name).Config
+        return next(f.default for f in msgspec.structs.fields(cfg) if f.name == field)
+
+    for type_name, field in (("lakibeam", "device_ip"), ("livox", "device_ip"), ("livox", "host"),
+                             ("livox", "discovery_address")):
+        addr = ipaddress.ip_address(default(type_name, field))
+        assert any(addr in n for n in nets), f"{type_name}.{field} = {addr} is outside IPAddressAllow"
+    assert ipaddress.ip_address("192.168.8.2") in ipaddress.ip_network("192.168.8.0/24")  # Lakibeam USB-C
+    assert any(ipaddress.ip_address("192.168.8.2") in n for n in nets)
+
+
+def _exposure(unit: Path):
+    """``systemd-analyze security --offline=true`` overall figure, or None when this systemd lacks it."""
+    out = subprocess.run(["systemd-analyze", "security", "--offline=true", "--no-pager", str(unit)],
+                         capture_output=True, text=True)
+    text = out.stdout + out.stderr
+    for line in text.splitlines():
+        if "Overall exposure level" in line:
+            return float(line.split(":", 1)[1].split()[0]), text
+    return None, text
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None,
+                    reason="systemd-analyze not installed (Debian: apt-get install systemd); the unit's "
+                           "settings are still checked by test_unit_has_the_sandbox_settings")
+def test_systemd_analyze_security_exposure(tmp_path):
+    unit = tmp_path / "scout.service"
+    unit.write_text(UNIT.read_text())
+    level, text = _exposure(unit)
+    if level is None and "offline" in text:
+        pytest.skip("this systemd-analyze has no --offline (systemd < 250)")
+    assert level is not None, text
+    assert level <= EXPOSURE_LIMIT, text
