@@ -43,7 +43,9 @@ class App:
         self.supervisor = Supervisor(
             rt.restart_backoff_initial, rt.restart_backoff_max, rt.restart_limit, rt.restart_window
         )
-        self.control = ControlServer(cfg.control.socket, cfg.control.max_request_bytes, cfg.control.max_clients)
+        self.control = ControlServer(
+            cfg.control.socket, cfg.control.max_request_bytes, cfg.control.max_clients, cfg.control.idle_timeout
+        )
         self.stall = StallProbe(rt.stall_interval)
         self.notifier = notifier if notifier is not None else Notifier()
         self.devices: Dict[str, DeviceContext] = {}

@@ -3,9 +3,14 @@
 Request:  ``{"cmd": "map.start", "args": {...}, "id": 7}``  (``args`` and ``id`` optional)
 Reply:    ``{"ok": true, "result": ..., "id": 7}``  or  ``{"ok": false, "error": "...", "id": 7}``
 
-It is the hook for the button, the CLI and any future UI. A malformed, unknown or oversized request
-gets an error reply (an oversized one also closes that connection, since its framing is lost); it never
-crashes the service. Handlers are registered by tasks and devices with :meth:`ControlServer.register`.
+It is the hook for the CLI and any future UI. A malformed, unknown or oversized request gets an error
+reply (an oversized one also closes that connection, since its framing is lost); it never crashes the
+service. Handlers are registered by tasks and devices with :meth:`ControlServer.register`.
+
+Connections are limited (``max_clients``), so a connection that sends no complete request, or leaves a
+reply unread, for ``idle_timeout`` seconds is closed: clients that connect and say nothing cannot lock
+the CLI out for longer than that. The CLI connects, asks once and leaves. The button devices need no
+slot: they run the same handlers in-process with :meth:`ControlServer.call`.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from pathlib import Path
 from typing import Any, Awaitable, Callable, Dict, Optional
 
 from runtime.paths import expand
+from runtime.settings.core import ControlSettings
 
 log = logging.getLogger("scout.control")
 
@@ -30,11 +36,22 @@ class CommandError(Exception):
     """Raised by a handler to send a clean error reply (no traceback in the log)."""
 
 
+_DEFAULTS = ControlSettings()
+
+
 class ControlServer:
-    def __init__(self, path: str, max_request_bytes: int = 65536, max_clients: int = 16) -> None:
+    def __init__(
+        self,
+        path: str,
+        max_request_bytes: int = _DEFAULTS.max_request_bytes,
+        max_clients: int = _DEFAULTS.max_clients,
+        idle_timeout: float = _DEFAULTS.idle_timeout,
+    ) -> None:
         self.path = expand(path)
         self.max_request_bytes = max_request_bytes
         self.max_clients = max_clients
+        self.idle_timeout = idle_timeout
+        self.idle_closed = 0  # connections closed by idle_timeout
         self.handlers: Dict[str, Handler] = {}
         self._server: Optional[asyncio.AbstractServer] = None
         self._clients = 0
@@ -92,27 +109,35 @@ class ControlServer:
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         if self._clients >= self.max_clients:
-            await _send(writer, {"ok": False, "error": "too many control connections"})
+            await self._reply(writer, {"ok": False, "error": "too many control connections"})
             writer.close()
             return
         self._clients += 1
         try:
             while True:
                 try:
-                    line = await reader.readuntil(b"\n")
+                    line = await asyncio.wait_for(reader.readuntil(b"\n"), self.idle_timeout)
+                except asyncio.TimeoutError:
+                    self.idle_closed += 1
+                    log.debug("control connection idle for %g s: closed", self.idle_timeout)
+                    await self._reply(
+                        writer, {"ok": False, "error": f"no request for {self.idle_timeout:g} s: closing"}
+                    )
+                    break
                 except asyncio.IncompleteReadError as e:
                     if e.partial.strip():
-                        await _send(writer, await self.handle_line(e.partial))
+                        await self._reply(writer, await self.handle_line(e.partial))
                     break
                 except asyncio.LimitOverrunError:
                     self.errors += 1
-                    await _send(
+                    await self._reply(
                         writer, {"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"}
                     )
                     break
                 if not line.strip():
                     continue
-                await _send(writer, await self.handle_line(line))
+                if not await self._reply(writer, await self.handle_line(line)):
+                    break
         except (ConnectionError, OSError):
             pass
         finally:
@@ -121,6 +146,16 @@ class ControlServer:
                 writer.close()
             except Exception:  # pragma: no cover
                 pass
+
+    async def _reply(self, writer: asyncio.StreamWriter, reply: Dict[str, Any]) -> bool:
+        """Send one reply; False when the client has not read it within idle_timeout (it holds a slot)."""
+        writer.write(encode_reply(reply))
+        try:
+            await asyncio.wait_for(writer.drain(), self.idle_timeout)
+        except asyncio.TimeoutError:
+            self.idle_closed += 1
+            return False
+        return True
 
     async def handle_line(self, line: bytes) -> Dict[str, Any]:
         """Turn one request line into its reply (used by the socket and by tests)."""
@@ -163,11 +198,6 @@ def _with_id(reply: Dict[str, Any], rid: Any) -> Dict[str, Any]:
     if rid is not None:
         reply["id"] = rid
     return reply
-
-
-async def _send(writer: asyncio.StreamWriter, reply: Dict[str, Any]) -> None:
-    writer.write(encode_reply(reply))
-    await writer.drain()
 
 
 def encode_reply(reply: Dict[str, Any]) -> bytes:

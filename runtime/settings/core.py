@@ -15,6 +15,10 @@ class ControlSettings(Section, frozen=True, kw_only=True):
     )
     max_request_bytes: Annotated[int, doc("longest request line accepted", "bytes", ge=64, le=1048576)] = 65536
     max_clients: Annotated[int, doc("concurrent control connections", ge=1, le=256)] = 16
+    idle_timeout: Annotated[
+        float, doc("a connection with no complete request (or an unread reply) for this long is closed", "s",
+                   gt=0, le=3600)
+    ] = 5.0
 
 
 class LoggingSettings(Section, frozen=True, kw_only=True):
