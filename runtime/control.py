@@ -250,10 +250,16 @@ def request(path: str, cmd: str, args: Optional[Dict[str, Any]] = None, timeout:
             raise ControlClientError(
                 f"permission denied on {path} (join the service's group, or use sudo)"
             ) from None
-        s.sendall(json.dumps({"cmd": cmd, "args": args or {}}).encode() + b"\n")
+        try:
+            s.sendall(json.dumps({"cmd": cmd, "args": args or {}}).encode() + b"\n")
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the service answered and closed first ("too many control connections"): read that
         buf = b""
         while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
+            try:
+                chunk = s.recv(65536)
+            except ConnectionResetError:
+                break
             if not chunk:
                 break
             buf += chunk
