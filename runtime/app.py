@@ -63,6 +63,12 @@ class App:
         #: The simulated world/motion shared by emulator devices (runtime.sim.scenario.scenario_for).
         self.sim: Any = None
         self._built = False
+        # Import every task module and this config's device modules now, before the loop's clock (the
+        # stall probe) starts: the first import of scipy & co. takes about a second and used to run
+        # inside run(), holding the loop ("unhealthy: loop stalled 600-1600 ms" at every start).
+        self._task_modules = registry.task_modules()
+        for dcfg in cfg.enabled_devices().values():
+            registry.device(dcfg.type_name)
         self.control.register("status", self._cmd_status)
         self.control.register("shutdown", self._cmd_shutdown)
 
@@ -78,7 +84,7 @@ class App:
             self.devices[name] = ctx
             if not self.replay:
                 self.supervisor.add(_device_spec(mod, ctx))
-        for mod in registry.task_modules():
+        for mod in self._task_modules:
             for spec in mod.build(self) or []:
                 self.supervisor.add(spec)
 

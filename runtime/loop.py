@@ -5,7 +5,9 @@ with the same behaviour: nothing in Scout depends on either's extras.
 
 The stall probe is a timer that asks to run every ``interval`` seconds; the lag between when it was
 due and when it ran is the loop's stall (time a ready event had to wait because something else held the
-loop). It is the number BRIEF §4 budgets (p99 <= 10 ms on this machine).
+loop). It is the number BRIEF §4 budgets (p99 <= 10 ms on this machine). Its clock starts when the probe
+starts running: set-up before that (imports, building devices and tasks) is not a stall of a running
+loop, and the App does it first.
 """
 
 from __future__ import annotations
@@ -60,10 +62,12 @@ class StallProbe:
         self.interval = interval
         self.lags = Window(window)
         self.current = 0.0
-        self.last_tick = time.monotonic()
+        #: When the probe last ran; None until :meth:`run` starts (the loop's clock has not started).
+        self.last_tick: Optional[float] = None
 
     async def run(self) -> None:
-        due = time.monotonic() + self.interval
+        self.last_tick = time.monotonic()
+        due = self.last_tick + self.interval
         while True:
             await asyncio.sleep(max(0.0, due - time.monotonic()))
             now = time.monotonic()
@@ -76,5 +80,8 @@ class StallProbe:
                 due = now + self.interval
 
     def stalled_for(self) -> float:
-        """Seconds since the probe last ran beyond its period: > 0 while the loop is blocked."""
+        """Seconds since the probe last ran beyond its period: > 0 while the loop is blocked (0 before
+        the probe has started)."""
+        if self.last_tick is None:
+            return 0.0
         return max(0.0, time.monotonic() - self.last_tick - self.interval)

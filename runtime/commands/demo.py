@@ -337,7 +337,7 @@ def format_summary(s: Dict[str, Any]) -> str:
     for k, v in (s.get("latency_ms") or {}).items():
         lines.append(f"    {k:<26} {_ms(v, 'p50')} / {_ms(v, 'p99')}")
     stall = s.get("loop_stall_ms") or {}
-    lines.append(f"  loop stall: p50 {_ms(stall, 'p50')} ms, p99 {_ms(stall, 'p99')} ms")
+    lines.append(f"  loop stall: p50 {_ms(stall, 'p50')} ms, p99 {_ms(stall, 'p99')} ms, max {_ms(stall, 'max')} ms")
     lines.append(f"  cpu: {s.get('cpu_s')} s = {s.get('cpu_share_pct')}% of one core; rss {s.get('rss_mb')} MB")
     acc = s.get("accuracy")
     if acc:
