@@ -135,15 +135,17 @@ async def _cli(path: str, cmd: str):
 def test_idle_connections_are_closed_and_the_cli_gets_in(tmp_path):
     async def main():
         path = str(tmp_path / "c.sock")
-        srv = ControlServer(path, max_clients=16, idle_timeout=0.5)
+        # 3 s: long enough for the "too many" check below to run while the slots are held on a loaded
+        # machine; nothing waits for it to pass except the reads, which return as soon as it has.
+        srv = ControlServer(path, max_clients=16, idle_timeout=3.0)
         await srv.start()
         clients = await _idle_clients(path, 64)
         await _wait(lambda: srv._clients == 16, 10.0, "16 idle connections holding every slot")
         refused = await _cli(path, "ping")
         assert "too many control connections" in str(refused)
         # each held connection gets a clear last line, then EOF; the 48 refused ones got "too many"
-        lines = [await asyncio.wait_for(r.read(), 20.0) for r, _ in clients]
-        idle = [l for l in lines if b"no request for 0.5 s" in l]
+        lines = [await asyncio.wait_for(r.read(), 30.0) for r, _ in clients]
+        idle = [l for l in lines if b"no request for 3 s" in l]
         assert len(idle) == 16 and all(b"too many" in l for l in lines if l not in idle)
         await _wait(lambda: srv._clients == 0, 10.0, "slots freed")
         assert srv.idle_closed == 16
@@ -166,8 +168,8 @@ def test_slow_and_unread_clients_lose_their_slot(tmp_path):
         w1.write(b'{"cmd":')  # never finished
         r2, w2 = await asyncio.open_unix_connection(path)
         w2.write(b'{"cmd":"big"}\n' * 200)  # ~200 MB of replies it never reads
-        await _wait(lambda: srv._clients == 0, 20.0, "both slots freed")
-        assert srv.idle_closed == 2
+        await _wait(lambda: srv.idle_closed == 2, 20.0, "both connections closed as idle")
+        await _wait(lambda: srv._clients == 0, 10.0, "both slots freed")
         assert await _cli(path, "ping") == "pong"
         for w in (w1, w2):
             w.close()
