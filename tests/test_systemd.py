@@ -135,8 +135,7 @@ def test_ip_allow_list_covers_the_sensor_defaults():
                              ("livox", "discovery_address")):
         addr = ipaddress.ip_address(default(type_name, field))
         assert any(addr in n for n in nets), f"{type_name}.{field} = {addr} is outside IPAddressAllow"
-    assert ipaddress.ip_address("192.168.8.2") in ipaddress.ip_network("192.168.8.0/24")  # Lakibeam USB-C
-    assert any(ipaddress.ip_address("192.168.8.2") in n for n in nets)
+    assert any(ipaddress.ip_address("192.168.8.2") in n for n in nets)  # Lakibeam1 over USB-C (protocols.md)
 
 
 def _exposure(unit: Path):
