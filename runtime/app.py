@@ -43,7 +43,9 @@ class App:
         self.supervisor = Supervisor(
             rt.restart_backoff_initial, rt.restart_backoff_max, rt.restart_limit, rt.restart_window
         )
-        self.control = ControlServer(cfg.control.socket, cfg.control.max_request_bytes, cfg.control.max_clients)
+        self.control = ControlServer(
+            cfg.control.socket, cfg.control.max_request_bytes, cfg.control.max_clients, cfg.control.idle_timeout
+        )
         self.stall = StallProbe(rt.stall_interval)
         self.notifier = notifier if notifier is not None else Notifier()
         self.devices: Dict[str, DeviceContext] = {}
@@ -61,6 +63,12 @@ class App:
         #: The simulated world/motion shared by emulator devices (runtime.sim.scenario.scenario_for).
         self.sim: Any = None
         self._built = False
+        # Import every task module and this config's device modules now, before the loop's clock (the
+        # stall probe) starts: the first import of scipy & co. takes about a second and used to run
+        # inside run(), holding the loop ("unhealthy: loop stalled 600-1600 ms" at every start).
+        self._task_modules = registry.task_modules()
+        for dcfg in cfg.enabled_devices().values():
+            registry.device(dcfg.type_name)
         self.control.register("status", self._cmd_status)
         self.control.register("shutdown", self._cmd_shutdown)
 
@@ -76,7 +84,7 @@ class App:
             self.devices[name] = ctx
             if not self.replay:
                 self.supervisor.add(_device_spec(mod, ctx))
-        for mod in registry.task_modules():
+        for mod in self._task_modules:
             for spec in mod.build(self) or []:
                 self.supervisor.add(spec)
 
