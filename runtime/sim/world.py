@@ -143,7 +143,10 @@ class World:
     """Wall segments with heights, an optional route, and ray casting against them.
 
     ``segments`` (N, 4) float64 ``[x0, y0, x1, y1]`` (m, world frame) and ``heights`` (N,) (m) are
-    read-only arrays; build a new World to change them.
+    read-only arrays; build a new World to change them. ``shapes`` keeps the closed outlines the
+    file drew (polygons, boxes, circles, closed walls) as ``(points (K, 2), height)``: the segments
+    alone cannot say what is inside a shape, and checking a map against the world needs that
+    (:mod:`runtime.sim.mapcheck`).
     """
 
     def __init__(
@@ -153,6 +156,7 @@ class World:
         name: str = "world",
         route: Optional[np.ndarray] = None,
         route_closed: bool = True,
+        shapes: Sequence[Tuple[np.ndarray, float]] = (),
     ) -> None:
         seg = np.array(segments, dtype=np.float64).reshape(-1, 4)
         keep = (seg[:, 0] != seg[:, 2]) | (seg[:, 1] != seg[:, 3])  # zero-length segments hit nothing
@@ -172,6 +176,9 @@ class World:
         r.setflags(write=False)
         self.route = r
         self.route_closed = route_closed
+        self.shapes: List[Tuple[np.ndarray, float]] = [
+            (np.asarray(pts, dtype=np.float64).reshape(-1, 2), float(hh)) for pts, hh in shapes
+        ]
         # per-segment terms reused by every cast
         self._ex = seg[:, 2] - seg[:, 0]
         self._ey = seg[:, 3] - seg[:, 1]
@@ -205,18 +212,21 @@ class World:
             raise WorldError(msg) from None
         segs: List[np.ndarray] = []
         hs: List[np.ndarray] = []
+        shapes: List[Tuple[np.ndarray, float]] = []
 
-        def add(s: np.ndarray, height: Optional[float], where: str) -> None:
+        def add(s: np.ndarray, height: Optional[float], where: str, closed: bool = True) -> None:
             h = wf.height if height is None else height
             if not h > 0:
                 raise WorldError(f"{where}.height: must be > 0")
             segs.append(s)
             hs.append(np.full(len(s), float(h)))
+            if closed and len(s) >= 3:
+                shapes.append((s[:, :2].copy(), float(h)))
 
         for i, w in enumerate(wf.wall):
             if len(w.points) < 2:
                 raise WorldError(f"wall[{i}].points: needs at least 2 points")
-            add(_polyline(w.points, w.closed), w.height, f"wall[{i}]")
+            add(_polyline(w.points, w.closed), w.height, f"wall[{i}]", closed=w.closed)
         for i, pg in enumerate(wf.polygon):
             if len(pg.points) < 3:
                 raise WorldError(f"polygon[{i}].points: needs at least 3 points")
@@ -238,7 +248,7 @@ class World:
                 raise WorldError("route.points: needs at least 2 points")
             route = np.asarray(wf.route.points, dtype=np.float64)
             closed = wf.route.closed
-        return cls(np.vstack(segs), np.concatenate(hs), name=wf.name, route=route, route_closed=closed)
+        return cls(np.vstack(segs), np.concatenate(hs), name=wf.name, route=route, route_closed=closed, shapes=shapes)
 
     # -- geometry ----------------------------------------------------------------------------------
     @property
