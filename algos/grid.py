@@ -77,9 +77,10 @@ class GridParams:
     p_max: float = 0.97
     #: Returns beyond this are not marked as hits; every ray clears at most this far (m).
     max_range: float = 30.0
-    #: How far a beam without a return (+inf, or >= the sensor's range_max) clears (m); 0 = not at
-    #: all. Short by default, like Cartographer's ``missing_data_ray_length`` (5 m): "no return"
-    #: also happens on glass and black surfaces, and clearing far through them erases real walls.
+    #: How far a beam without a return (+inf, or >= the sensor's range_max) clears (m), at most the
+    #: sensor's range_max; 0 = not at all. NaN (never measured) never clears. Short by default,
+    #: like Cartographer's ``missing_data_ray_length`` (5 m): "no return" also happens on glass and
+    #: black surfaces, and clearing far through them erases real walls.
     no_return_range: float = 5.0
     tile_size: int = 64
     #: Time constant of the exponential decay of every cell towards unknown (s); 0 = no decay.
@@ -592,9 +593,11 @@ class OccupancyGrid:
     ) -> bool:
         """Insert one scan taken with the base frame at ``pose = (x, y, yaw)`` in the map frame.
 
-        ``ranges`` (m; +inf or >= ``range_max`` = no return) and ``angles`` (rad) are per beam in the
-        base frame; rays start at ``origin``, the sensor's position in the base frame. Beams shorter
-        than ``range_min`` or NaN are ignored. Returns False when the scan had no usable beam.
+        ``ranges`` (m) and ``angles`` (rad) are per beam in the base frame; rays start at ``origin``,
+        the sensor's position in the base frame. REP-117: NaN (not measured: a blind window, an
+        invalid reading) and beams shorter than ``range_min`` are ignored, never clear anything;
+        +inf or >= ``range_max`` is a no-return (nothing within ``range_max``), which clears
+        ``min(no_return_range, range_max)``. Returns False when the scan had no usable beam.
         ``stamp`` (s) drives the decay clock.
         """
         p = self.params
@@ -617,13 +620,15 @@ class OccupancyGrid:
             valid = np.isfinite(ranges) & (ranges >= max(range_min, 0.0)) & ~no_return
         hit = valid & (ranges <= p.max_range)
         clear_far = valid & ~hit  # a return beyond max_range: free up to max_range
-        clear_nr = no_return if p.no_return_range > 0 else np.zeros_like(no_return)
+        # A no-return says nothing was within the sensor's range_max: it clears no farther.
+        nr_len = min(p.no_return_range, range_max) if 0 < range_max < math.inf else p.no_return_range
+        clear_nr = no_return if nr_len > 0 else np.zeros_like(no_return)
         use = hit | clear_far | clear_nr
         if not use.any():
             self.stats.empty += 1
             return False
         inv = 1.0 / p.resolution
-        r = np.where(hit, ranges, np.where(clear_nr, p.no_return_range, p.max_range))[use] * inv
+        r = np.where(hit, ranges, np.where(clear_nr, nr_len, p.max_range))[use] * inv
         a = angles[use] + yaw
         is_hit = hit[use]
         # Everything in cells from here on.

@@ -3,7 +3,11 @@
 Wire facts (../shared/protocols.md §1, from Richbeam's ROS drivers and SDK): one UDP payload is 1206
 bytes: 12 data blocks of 100 bytes, then a u32 LE timestamp in µs (offset 1200) and a u16 LE factory
 word 0x4037 (offset 1204). A block is: u16 flag 0xEEFF, u16 azimuth in 0.01° (0..35999), then 16
-points of {u16 Dist_1 mm, u8 RSSI_1, u16 Dist_2, u8 RSSI_2}. Distance 0 = no return. Only the first
+points of {u16 Dist_1 mm, u8 RSSI_1, u16 Dist_2, u8 RSSI_2}. Distance 0 = no valid return (also every
+beam of the blind window outside ``scan_range``): it becomes NaN, never +inf, because it does not
+say that nothing was within range (REP-117: NaN invalid, +inf no return within range; a mapper
+clears free space along +inf beams, and clearing along the blind window's beams erased the walls
+behind the sensor, issue 14); a distance beyond ``range_max`` is +inf. Only the first
 echo is used (the second one is undocumented). Points in a block are evenly spaced; the packet
 timestamp is the time of its first point and points follow at the inter-packet interval / 192.
 
@@ -15,7 +19,7 @@ What this module does with them, and why:
   0xFFFF or >= 36000 is dropped on its own (counted), the rest of the packet is kept.
 * :class:`ScanAssembler` places every return into a **fixed angular grid** of ``N = 360° /
   resolution`` bins (bin ``b`` = device azimuth ``b × resolution``), so every published scan of a
-  configuration has the same beam count and angles; a lost packet leaves its bins at +inf, it never
+  configuration has the same beam count and angles; a lost packet leaves its bins at NaN, it never
   shifts the grid or merges two turns (an azimuth between two grid angles goes to the nearest bin:
   at most half a resolution step off). Revolutions are cut where the unwrapped azimuth crosses a
   multiple of 360°, which finds the wrap wherever it falls (inside a packet or between two), never by
@@ -395,12 +399,15 @@ class ScanAssembler:
         self.clock = ClockMapper()
         self._nominal_rate = self.n * p.frequency / 1e6  # bins per µs
         self._build_grid()
-        # distance (mm, u16) -> range (m, float32; +inf = no return, out of limits) in one lookup
+        # distance (mm, u16) -> range (m, float32) in one lookup, REP-117: NaN = not a measurement
+        # (distance 0: the device sends it for the blind window, a missed echo and a too-weak return
+        # alike, so it never says "nothing within range"; below range_min: not trustworthy), +inf =
+        # a return beyond range_max (nothing within range). Only +inf may clear free space downstream.
         mm = np.arange(65536, dtype=np.float64) * 1e-3
         ok = (mm > 0) & (mm >= p.range_min) & (mm <= p.range_max)
-        self._range_lut = np.where(ok, mm, np.inf).astype(np.float32)
+        self._range_lut = np.where(ok, mm, np.where(mm > p.range_max, np.inf, np.nan)).astype(np.float32)
         self._valid_lut = ok.astype(np.float32)
-        self._ranges = np.full(self.n, np.inf, dtype=np.float32)
+        self._ranges = np.full(self.n, np.nan, dtype=np.float32)
         self._intens = np.zeros(self.n, dtype=np.float32)
         self._times = np.zeros(self.n, dtype=np.float64)
         self._got = np.zeros(self.n, dtype=bool)
@@ -481,7 +488,7 @@ class ScanAssembler:
         return carried
 
     def _start_rev(self, rev: int, partial: bool) -> None:
-        self._ranges.fill(np.inf)
+        self._ranges.fill(np.nan)  # a bin no packet filled was never measured
         self._intens.fill(0.0)
         self._got.fill(False)
         self._rev = rev

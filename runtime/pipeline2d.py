@@ -140,10 +140,19 @@ def scan_to_points(scan: LaserScan, min_range: float, max_range: float) -> np.nd
 
 def rebin_scan(scan: LaserScan, points: np.ndarray) -> LaserScan:
     """A LaserScan on ``scan``'s grid holding ``points`` (deskewed, scan frame): each point goes to the
-    beam whose angle (from the scan origin) is nearest; a beam hit twice keeps the nearer point,
-    a beam hit by none is +inf. All beams then share the scan's stamp (time offsets 0)."""
+    beam whose angle (from the scan origin) is nearest; a beam hit twice keeps the nearer point.
+    A beam hit by none is NaN (nothing measured there) when its own return became a point that moved
+    away, and otherwise keeps its input value: NaN stays NaN, +inf (no return within range) stays
+    +inf, and (``points`` row-aligned with the beams) a reading the deskew did not use, outside its
+    range limits, stays as read. So an unmeasured beam, or one whose return moved to a neighbour,
+    never turns into a no-return the mapper would clear free space along (REP-117, issue 14). All
+    beams then share the scan's stamp (time offsets 0)."""
     n = scan.ranges.shape[0]
-    out = np.full(n, np.inf, dtype=np.float32)
+    src = np.asarray(scan.ranges, dtype=np.float32)
+    out = np.where(np.isfinite(src), np.float32(np.nan), src)
+    if points.shape[0] == n:
+        unused = np.isfinite(src) & ~np.isfinite(points[:, 0])
+        out[unused] = src[unused]
     fin = np.isfinite(points[:, 0])
     if np.any(fin):
         ox, oy = scan.origin
@@ -346,7 +355,7 @@ class Pipeline2D:
 
     def last_deskewed(self) -> Optional[LaserScan]:
         """The last processed scan as published on ``scan.deskewed``: re-binned onto its grid when
-        it was corrected (beams outside [min_range, max_range] then read +inf), else unchanged."""
+        it was corrected (see :func:`rebin_scan` for beams without a point), else unchanged."""
         if self._desk is None and self._desk_src is not None:
             scan, pts, how = self._desk_src
             self._desk = rebin_scan(scan, pts) if how != "none" else scan

@@ -159,6 +159,25 @@ def test_no_return_clears_to_no_return_range_without_a_hit():
     assert g2.logodds(2, 0) < 0 and g2.logodds(7, 0) == 0.0 and g2.logodds(3, 0) == 0.0
 
 
+def test_nan_never_clears_and_inf_clears_only_within_range_max():
+    """REP-117: NaN (a blind window, an invalid reading) is no information: it touches no cell, even
+    next to no-returns and with no_return_range on; +inf (nothing within range_max) clears at most
+    range_max, however long no_return_range is (issue 14)."""
+    g = grid1(no_return_range=3.0)
+    # beams along +x (NaN), +y (+inf), -x (NaN), -y (a hit at 2 m)
+    ok = g.integrate((0.5, 0.5, 0.0), [math.nan, math.inf, math.nan, 2.0],
+                     [0.0, math.pi / 2, math.pi, -math.pi / 2])
+    assert ok
+    assert all(g.logodds(i, 0) == 0.0 for i in (1, 2, 3)) and all(g.logodds(-i, 0) == 0.0 for i in (1, 2, 3))
+    assert all(g.logodds(0, i) < 0 for i in (1, 2, 3)) and g.logodds(0, 4) == 0.0
+    assert g.logodds(0, -2) > 0 and g.logodds(0, -1) < 0
+    assert not grid1(no_return_range=3.0).integrate((0.5, 0.5, 0.0), [math.nan] * 3, [0.0, 1.0, 2.0])
+    # a sensor with a 1.2 m range_max: its no-return says nothing about cells farther than that
+    g2 = grid1(no_return_range=3.0)
+    g2.integrate((0.5, 0.5, 0.0), [math.inf], [0.0], range_max=1.2)
+    assert g2.logodds(1, 0) < 0 and g2.logodds(2, 0) == 0.0 and g2.logodds(3, 0) == 0.0
+
+
 def test_no_return_clearing_can_be_off():
     g = grid1(no_return_range=0.0)
     assert not g.integrate((0.5, 0.5, 0.0), [math.inf, math.nan], [0.0, 1.0])

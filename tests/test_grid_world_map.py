@@ -30,6 +30,10 @@ def test_demo_map_free_space_lies_inside_the_building(tmp_path: Path) -> None:
     run = tmp_path / "run"
     run.mkdir()
     cfg = demo.demo_config("handheld", tmp_path / "maps", run, 1.0, 0)
+    # any free source port for the twin: a demo running elsewhere on the machine holds 127.0.0.2:2368
+    lidar = cfg.devices["lidar"]
+    lidar = msgspec.structs.replace(lidar, emulator=msgspec.structs.replace(lidar.emulator, source_port=0))
+    cfg = msgspec.structs.replace(cfg, devices={**cfg.devices, "lidar": lidar})
     s = run_async(demo._run(cfg, argparse.Namespace(profile="handheld", duration=DEMO_S, json=True)))
     assert s["ok"], demo.format_summary(s)
     r = mapcheck.check_session(s["session_dir"], World.default(), scan_height=0.3)

@@ -229,6 +229,7 @@ def test_loss_of_one_packet_anywhere_keeps_beam_count_and_grid(res: float, freq:
             assert s.ranges.shape == (n,) and s.angle_min == r.angle_min and s.angle_increment == r.angle_increment
             hole = ~np.isfinite(s.ranges)
             assert hole.sum() in (0, 192) or 0 < hole.sum() < 192  # a packet's bins, maybe split by a wrap
+            assert np.isnan(s.ranges[hole]).all()  # never measured: NaN, not a no-return (+inf)
             np.testing.assert_array_equal(s.ranges[~hole], r.ranges[~hole])
         assert sum(int((~np.isfinite(s.ranges)).sum()) for s in scans) == 192
         # stamps do not move when a packet is lost
@@ -343,6 +344,8 @@ def test_mounting_and_conventions_rotate_the_grid() -> None:
 
 
 def test_range_limits_and_no_return() -> None:
+    """REP-117 values: distance 0 (blind window, no valid echo) and readings below range_min are NaN,
+    never +inf, so no mapper clears free space along them; beyond range_max is +inf."""
     az = [400 * k for k in range(12)]
     dist = [0, 20, 150, 65535] * 48
     a = _asm(range_min=0.05, range_max=60.0)
@@ -353,7 +356,7 @@ def test_range_limits_and_no_return() -> None:
         pkts.append((build_packet(azp, dist, [50] * 192, int(p * 192 * per_pt)), 1.0 + p * 0.005))
     s = _feed(a, pkts)[0]
     r = s.ranges[:4]
-    assert np.isinf(r[0]) and np.isinf(r[1]) and r[2] == pytest.approx(0.15) and np.isinf(r[3])
+    assert np.isnan(r[0]) and np.isnan(r[1]) and r[2] == pytest.approx(0.15) and np.isposinf(r[3])
     assert s.intensities[0] == 0 and s.intensities[2] == 50
     del az
 

@@ -76,6 +76,8 @@ def test_round_trip_matches_the_ray_cast_world(freq: int, res: float) -> None:
             seen = np.isfinite(scan.ranges)
             # the 270° window: device azimuth 45..315 = sensor angles -135..135 deg around the front
             assert 0.74 < seen.mean() <= 0.752
+            # the blind window is sent as distance 0: unmeasured (NaN), never a no-return (+inf)
+            assert np.isnan(scan.ranges[~seen]).all()
             err = scan.ranges[seen] - truth[seen]
             assert np.abs(err).max() < 5 * noise + 0.001
             assert abs(err.std() - noise) < 0.2 * noise and abs(err.mean()) < 0.002

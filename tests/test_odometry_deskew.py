@@ -169,8 +169,28 @@ def test_rebin_keeps_the_nearest_point_per_beam() -> None:
     mid = (n - 1) // 2
     assert out.ranges[mid] == pytest.approx(1.0)  # two points on the centre beam: the nearer
     assert out.ranges[n - 1] == pytest.approx(3.0)  # +90°
-    assert np.isinf(out.ranges[0])
+    assert np.isnan(out.ranges[0])  # its return (2 m) is no point of this set: nothing measured there
     assert out.ranges.dtype == np.float32
+
+
+def test_rebin_keeps_nan_and_no_return_apart() -> None:
+    """Beams without a point after the deskew keep what they said: NaN (not measured, e.g. a blind
+    window) stays NaN, +inf (nothing within range) stays +inf, a reading the deskew left out (beyond
+    its max_range) stays as read, and a beam whose return moved to a neighbour is NaN; so the mapper
+    never clears free space along a beam that measured nothing (issue 14)."""
+    n = 9
+    ang = np.linspace(-math.pi / 2, math.pi / 2, n)
+    pts = np.column_stack([np.cos(ang), np.sin(ang)]) * 2.0
+    scan = _laser_scan(pts, np.zeros(n))
+    scan.ranges[1] = np.nan
+    scan.ranges[2] = np.inf
+    scan.ranges[3] = 50.0  # beyond the pipeline's max_range: no point, but a measurement
+    moved = scan_to_points(scan, 0.0, 40.0)
+    moved[5] = moved[6]  # beam 5's return lands on beam 6 (the nearer one of the two wins)
+    out = rebin_scan(scan, moved)
+    assert np.isnan(out.ranges[1]) and np.isposinf(out.ranges[2]) and out.ranges[3] == 50.0
+    assert np.isnan(out.ranges[5]) and out.ranges[6] == pytest.approx(2.0)
+    np.testing.assert_allclose(out.ranges[[0, 4, 7, 8]], 2.0, rtol=1e-6)
 
 
 def test_bench_deskew_short_walk_reports_both_modes() -> None:

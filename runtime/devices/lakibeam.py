@@ -117,8 +117,8 @@ class LakibeamConfig(DeviceConfig, frozen=True, kw_only=True, tag="lakibeam"):
     max_missing_packets: Annotated[
         float, doc("a turn missing more packets' worth of beams than this is dropped", "packets", ge=0, le=20)
     ] = 2.0
-    range_min: Annotated[float, doc("closer returns are treated as no return", "m", ge=0)] = 0.05
-    range_max: Annotated[float, doc("farther returns are treated as no return", "m", gt=0)] = 100.0
+    range_min: Annotated[float, doc("closer returns are invalid (NaN: never clear free space)", "m", ge=0)] = 0.05
+    range_max: Annotated[float, doc("farther returns are no return (+inf: nothing within range)", "m", gt=0)] = 100.0
     rcvbuf: Annotated[int, doc("socket receive buffer to ask for (capped by net.core.rmem_max)", "bytes", ge=65536)] = 4 * 2**20
     topic: Annotated[str, doc("bus topic of the scans", min_length=1)] = "scan"
     frame_id: Annotated[str, doc("frame of the published scans", min_length=1)] = "base_link"

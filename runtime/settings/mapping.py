@@ -32,7 +32,12 @@ class MappingSettings(Section, frozen=True, kw_only=True):
     ] = 30.0
     no_return_range: Annotated[
         float,
-        doc("beams without a return (+inf or >= the sensor's range_max) clear this far; 0 = not at all", "m", ge=0),
+        doc(
+            "beams without a return (+inf or >= the sensor's range_max) clear this far, at most range_max; "
+            "NaN beams (not measured, e.g. a blind window) never clear; 0 = not at all",
+            "m",
+            ge=0,
+        ),
     ] = 5.0
     tile_size: Annotated[int, doc("cells per side of a storage tile", "cells", ge=16, le=512)] = 64
     decay_time: Annotated[
