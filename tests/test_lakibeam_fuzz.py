@@ -29,7 +29,7 @@ def _check(a: lk.ScanAssembler, scans: list) -> None:
     for s in scans:
         assert s.ranges.shape == (a.n,) and s.time_offsets.shape == (a.n,) and s.intensities.shape == (a.n,)
         assert s.angle_min == a.angle_min and s.angle_increment == a.angle_increment
-        assert not np.isnan(s.ranges).any() and np.all(s.ranges > 0)
+        assert np.all(np.isnan(s.ranges) | (s.ranges > 0))  # NaN = not measured (REP-117), never <= 0
         assert np.isfinite(s.time_offsets).all() and math.isfinite(s.stamp)
 
 
