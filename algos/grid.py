@@ -11,11 +11,8 @@ Why it is built this way:
   range-data inserter does). Hundreds of beams cross the cells next to the sensor; counting each would
   make the free space near the trajectory absurdly certain and let one scan erase a thin wall that
   other beams of the same scan hit.
-* **Exact traversal, vectorised.** The cells a segment crosses are the start cell plus one cell per
-  grid-line crossing (Amanatides & Woo 1987). Every crossing of a vertical line ``x = k * res`` is
-  computed for all rays at once with ``np.repeat``; the row at that crossing follows from the line
-  parameter, and symmetrically for horizontal lines. No per-ray Python loop and no sort: the set of
-  cells is what matters, not their order along the ray.
+* **Exact traversal, vectorised** (:mod:`algos.raytrace`): every cell a ray crosses, for all rays
+  at once, and the cells rays share near the sensor crossed once.
 * **Tiles, never a preset size.** Cells live in ``tile_size``² float32 tiles in a dict keyed by tile
   index (negative indices allowed), so the map grows in every direction and an update touches only the
   tiles under the scan: its cost depends on the number and length of rays, not on the map's size.
@@ -28,8 +25,8 @@ Why it is built this way:
   off diagonally costs about 400 MB per save, 600 m about 1 GB (issue 10). ``max_cells`` caps that
   bounding box: a scan that would grow it beyond the cap is not integrated and is counted
   (``stats.rejected_extent``), so the map's export size, and the memory a save needs, stay bounded.
-* **Motion gate.** During a rotation spike the scan's deskew and the pose are least trustworthy and a
-  smeared scan paints walls across free space; :class:`RotationGate` skips such scans.
+* **Motion gate and scan poses** live in :mod:`algos.scan_pose` (:class:`RotationGate`,
+  :func:`interpolate_pose`): they decide whether and where a scan enters the grid.
 
 Coordinates: the grid is anchored at the map frame's origin; cell ``(ix, iy)`` covers
 ``[ix * res, (ix + 1) * res) × [iy * res, (iy + 1) * res)``. Arrays handed out are indexed ``[iy, ix]``
@@ -43,6 +40,8 @@ from dataclasses import dataclass
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
+
+from algos.raytrace import covered_fraction, traverse
 
 TileKey = Tuple[int, int]  # (tile_y, tile_x)
 
@@ -145,226 +144,6 @@ class GridStats:
     rejected_extent: int = 0
 
 
-_ARANGE = np.arange(1 << 16, dtype=np.float64)
-
-
-def _arange(n: int) -> np.ndarray:
-    """``np.arange(n)`` as float64, a view of a cached array (grown on demand)."""
-    global _ARANGE
-    if n > _ARANGE.shape[0]:
-        _ARANGE = np.arange(max(n, 2 * _ARANGE.shape[0]), dtype=np.float64)
-    return _ARANGE[:n]
-
-
-def _traverse(
-    ax: float,
-    ay: float,
-    bx: np.ndarray,
-    by: np.ndarray,
-    width: int,
-    height: int,
-    skip: Optional[np.ndarray] = None,
-) -> np.ndarray:
-    """Flat indices ``row * width + col`` of every cell crossed by the segments from ``(ax, ay)`` to
-    each ``(bx[i], by[i])``, start and end cells included; coordinates are in cells, relative to a
-    window of ``width`` × ``height`` cells that contains every segment. Duplicates are left in.
-
-    Each grid-line crossing enters exactly one new cell (Amanatides & Woo 1987). For the ``j``-th
-    crossing of a vertical line the column entered is ``ix0 + s * (j + 1)`` and the row is
-    ``floor(y at that crossing)``, where ``y = y_first + j * slope``; symmetrically for horizontal
-    lines. All crossings of all rays are produced at once with ``np.repeat``. The arithmetic is
-    float64, relative to the window and local to each ray (``j`` counts from the ray's first
-    crossing), so rounding stays around 1e-13 cells. At an exact grid corner the diagonal cell is
-    entered (the minor coordinate is rounded towards the direction of motion).
-
-    ``skip`` (per ray, a fraction of its length in [0, 1]): crossings within that fraction of the ray
-    from the start may be left out, because other rays are known to cross the same cells there (see
-    :func:`covered_fraction`). The crossings kept are computed exactly as without it, from the common
-    start, so they are a subset of the full traversal's cells; at most one crossing more than the
-    fraction allows is kept per family (the count is rounded down, less one).
-    """
-    ix0 = math.floor(ax)
-    iy0 = math.floor(ay)
-    ix1 = np.floor(bx).astype(np.int64)
-    iy1 = np.floor(by).astype(np.int64)
-    dx = bx - ax
-    dy = by - ay
-    # Start cell, and every end cell explicitly (rounding must not be able to drop one).
-    out = [np.array([iy0 * width + ix0], dtype=np.int64), iy1 * width + ix1]
-    for major in (0, 1):
-        if major == 0:  # crossings of vertical lines: the column changes
-            a0, a_start, b_start, i1, da, db, hi = ix0, ax, ay, ix1, dx, dy, height - 1
-        else:  # crossings of horizontal lines: the row changes
-            a0, a_start, b_start, i1, da, db, hi = iy0, ay, ax, iy1, dy, dx, width - 1
-        for s, down in ((1, False), (1, True), (-1, False), (-1, True)):
-            n = (i1 - a0) * s
-            # Rays that cross lines of this family in direction s, grouped by the sign of their
-            # minor-axis motion (which decides the side taken at an exact corner).
-            sel = (n > 0) & ((db < 0) if down else (db >= 0))
-            if not sel.any():
-                continue
-            n = n[sel]
-            da_sel = da[sel]
-            slope = db[sel] / da_sel  # minor-axis cells per major-axis cell
-            first_line = a0 + (1 if s > 0 else 0)
-            if skip is None:
-                line0 = first_line - s * (np.cumsum(n) - n)
-            else:
-                # Crossings j < j0 lie within the covered fraction: |da| * fraction lines at least
-                # are crossed there (less one for the fractional first cell); start at j0.
-                j0 = np.floor(np.abs(da_sel) * skip[sel]).astype(np.int64)
-                j0 -= 1
-                np.maximum(j0, 0, out=j0)
-                np.minimum(j0, n, out=j0)
-                n = n - j0
-                keep = n > 0
-                if not keep.all():
-                    n, j0, slope = n[keep], j0[keep], slope[keep]
-                line0 = first_line + s * j0 - s * (np.cumsum(n) - n)
-            tot = int(n.sum())
-            if tot == 0:
-                continue
-            # Line crossed by crossing k (global index over the group): first_line + s * j with
-            # j = k - starts[ray] (+ j0); integers, so exact in float64.
-            line = np.repeat(line0.astype(np.float64), n)
-            if s > 0:
-                line += _arange(tot)
-            else:
-                line -= _arange(tot)
-            # Minor coordinate at the crossing, from the ray's own start (no cancellation).
-            minor = line - a_start
-            minor *= np.repeat(slope, n)
-            minor += b_start
-            if down:
-                # Moving towards lower cells, a crossing exactly on a minor grid line (a corner)
-                # enters the cell below/left of that line: ceil(v) - 1, which is floor(v) elsewhere.
-                np.ceil(minor, out=minor)
-                minor -= 1.0
-            else:
-                np.floor(minor, out=minor)
-            # Rounding (~1e-13 cells) can only move a crossing that is within that distance of a
-            # corner to the neighbouring cell, which the segment touches; the window has a cell of
-            # padding, and this clip guarantees an index inside it whatever the input.
-            np.maximum(minor, 0.0, out=minor)  # (np.clip's Python wrapper costs more than both)
-            np.minimum(minor, hi, out=minor)
-            entered = line  # the cell entered: the line itself going up, the one below going down
-            if s < 0:
-                entered -= 1.0
-            if major == 0:
-                minor *= width
-                minor += entered
-            else:
-                entered *= width
-                minor += entered
-            out.append(minor.astype(np.int64))
-    return np.concatenate(out)
-
-
-#: Rays the covered-fraction argument trusts to reach this close (cells) to their end or to the
-#: distance where their neighbours drift a cell apart; two cells keep it clear of every edge case.
-COVER_MARGIN = 2.0
-
-
-def covered_fraction(lengths: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Per ray from one start, the fraction of its length whose cells other rays cross too.
-
-    Why: a dense scan (1440 beams at 0.25°) crosses the cells near the sensor several times over
-    (four times on average on the handheld bench), and each crossing costs as much as a new cell. Rays
-    ``j - l`` and ``j + l`` bracket ray ``j``; while the wedge between them is narrower than one cell
-    (up to ``1 / angle`` cells from the start, the angle between them in radians), a cell that ray
-    ``j`` crosses cannot fit between them, so one of them crosses it too, provided both reach that far.
-    Applied level by level (odd rays bracketed by multiples of 2, those by multiples of 4, ...), the
-    rays kept whole (every 2**k-th) and the tails of the others together cross exactly the cells the
-    full rays cross, with ``COVER_MARGIN`` cells to spare at every bound. Rays that are not bracketed
-    in angle (unsorted, a seam, a gap of more than ~30°) are kept whole. ``lengths`` in cells.
-    """
-    r = np.asarray(lengths, dtype=np.float64)
-    th = np.asarray(angles, dtype=np.float64)
-    n = r.shape[0]
-    if n < 3:
-        return np.zeros(n)
-    # Ray j's level is its lowest set bit l (j = l mod 2l): bracketed by j - l and j + l. Levels do
-    # not depend on each other's results, so all are computed in one pass.
-    j = np.arange(1, n - 1)
-    step = j & -j
-    hi = j + step
-    keep = hi < n
-    j, step, hi = j[keep], step[keep], hi[keep]
-    lo = j - step
-    tl, tj, th_hi = th[lo], th[j], th[hi]
-    width = np.abs(th_hi - tl)
-    ok = (tj - tl) * (th_hi - tj) > 0.0
-    ok &= width < 0.5
-    reach = np.divide(1.0, width, out=np.zeros_like(width), where=ok)
-    c = np.minimum(np.minimum(reach, r[j]), np.minimum(r[lo], r[hi]))
-    c -= COVER_MARGIN
-    np.maximum(c, 0.0, out=c)
-    cover = np.zeros(n)
-    cover[j] = c
-    return np.divide(cover, r, out=np.zeros_like(cover), where=r > 0)
-
-
-def trace_rays(
-    start: Tuple[float, float], ends: np.ndarray, resolution: float
-) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Cells crossed by segments from one start point to each end point (map coordinates, m).
-
-    Returns ``(ix, iy, end_ix, end_iy)``: ``ix, iy`` list every cell some segment passes through,
-    the start and end cells included (duplicates across rays left in), and ``end_ix, end_iy`` the
-    cell of each end point, one per ray. A segment through a grid corner enters the diagonal cell.
-    This is the traversal :meth:`OccupancyGrid.integrate` uses, exposed for tests and tools.
-    """
-    ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
-    inv = 1.0 / resolution
-    sx, sy = float(start[0]) * inv, float(start[1]) * inv
-    ex, ey = ends[:, 0] * inv, ends[:, 1] * inv
-    # The window is padded by a cell so that rounding in the shift below cannot leave it; end
-    # cells are taken from the same shifted coordinates as the traversal, so they always agree.
-    x0 = math.floor(min(sx, float(ex.min()) if ex.size else sx)) - 1
-    y0 = math.floor(min(sy, float(ey.min()) if ey.size else sy)) - 1
-    x1 = math.floor(max(sx, float(ex.max()) if ex.size else sx)) + 1
-    y1 = math.floor(max(sy, float(ey.max()) if ey.size else sy)) + 1
-    w, h = x1 - x0 + 1, y1 - y0 + 1
-    lx, ly = ex - x0, ey - y0
-    flat = _traverse(sx - x0, sy - y0, lx, ly, w, h)
-    iy, ix = np.divmod(flat, w)
-    return ix + x0, iy + y0, np.floor(lx).astype(np.int64) + x0, np.floor(ly).astype(np.int64) + y0
-
-
-class RotationGate:
-    """Skip scans taken during rotation spikes (angular rate above ``max_rate``, rad/s).
-
-    Rates arrive as ``(time, rate)`` samples (gyro norm or odometry yaw rate; times in any one clock);
-    :meth:`allow` asks whether the peak over a scan's time span stays under the limit. A fixed ring of
-    the latest samples keeps memory constant. ``max_rate <= 0`` disables the gate.
-    """
-
-    def __init__(self, max_rate: float, capacity: int = 512) -> None:
-        self.max_rate = max_rate
-        self._t = np.full(capacity, -np.inf)
-        self._w = np.zeros(capacity)
-        self._i = 0
-        self.skipped = 0
-
-    def add(self, t: float, rate: float) -> None:
-        self._t[self._i] = t
-        self._w[self._i] = abs(rate)
-        self._i = (self._i + 1) % self._t.shape[0]
-
-    def peak(self, t0: float, t1: float) -> float:
-        """Largest |rate| among samples with ``t0 <= t <= t1`` (0 when there is none)."""
-        sel = (self._t >= t0) & (self._t <= t1)
-        return float(self._w[sel].max()) if sel.any() else 0.0
-
-    def allow(self, t0: float, t1: float, extra_rate: float = 0.0) -> bool:
-        """True when the scan spanning ``[t0, t1]`` may be integrated; counts refusals."""
-        if self.max_rate <= 0:
-            return True
-        if max(self.peak(t0, t1), abs(extra_rate)) > self.max_rate:
-            self.skipped += 1
-            return False
-        return True
-
 
 @dataclass
 class _Bounds:
@@ -384,6 +163,24 @@ class _Bounds:
             self.y0 = min(self.y0, y0)
             self.x1 = max(self.x1, x1)
             self.y1 = max(self.y1, y1)
+
+
+def _beam_lengths(
+    p: GridParams, ranges: np.ndarray, range_min: float, range_max: float
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per beam of a scan: ``(use, length, hit)``: whether it updates the grid, how far its ray
+    goes (m), whether its end cell is a hit (see :meth:`OccupancyGrid.integrate` for the rules)."""
+    with np.errstate(invalid="ignore"):
+        no_return = np.isposinf(ranges) | (ranges >= range_max)
+        valid = np.isfinite(ranges) & (ranges >= max(range_min, 0.0)) & ~no_return
+    hit = valid & (ranges <= p.max_range)
+    clear_far = valid & ~hit  # a return beyond max_range: free up to max_range
+    # A no-return says nothing was within the sensor's range_max: it clears no farther. NaN is
+    # neither valid nor a no-return: it never touches a cell.
+    nr_len = min(p.no_return_range, range_max) if 0 < range_max < math.inf else p.no_return_range
+    clear_nr = no_return if nr_len > 0 else np.zeros_like(no_return)
+    use = hit | clear_far | clear_nr
+    return use, np.where(hit, ranges, np.where(clear_nr, nr_len, p.max_range)), hit
 
 
 class OccupancyGrid:
@@ -615,24 +412,21 @@ class OccupancyGrid:
         sx = x + c * ox - s * oy
         sy = y + s * ox + c * oy
 
-        with np.errstate(invalid="ignore"):
-            no_return = np.isposinf(ranges) | (ranges >= range_max)
-            valid = np.isfinite(ranges) & (ranges >= max(range_min, 0.0)) & ~no_return
-        hit = valid & (ranges <= p.max_range)
-        clear_far = valid & ~hit  # a return beyond max_range: free up to max_range
-        # A no-return says nothing was within the sensor's range_max: it clears no farther.
-        nr_len = min(p.no_return_range, range_max) if 0 < range_max < math.inf else p.no_return_range
-        clear_nr = no_return if nr_len > 0 else np.zeros_like(no_return)
-        use = hit | clear_far | clear_nr
+        use, length, hit = _beam_lengths(p, ranges, range_min, range_max)
         if not use.any():
             self.stats.empty += 1
             return False
         inv = 1.0 / p.resolution
-        r = np.where(hit, ranges, np.where(clear_nr, nr_len, p.max_range))[use] * inv
-        a = angles[use] + yaw
-        is_hit = hit[use]
+        return self._insert(sx * inv, sy * inv, length[use] * inv, angles[use] + yaw, hit[use], stamp)
+
+    def _insert(
+        self, csx: float, csy: float, r: np.ndarray, a: np.ndarray, is_hit: np.ndarray, stamp: Optional[float]
+    ) -> bool:
+        """Write rays from the sensor at cell coordinates ``(csx, csy)``: lengths ``r`` (cells), map
+        angles ``a`` (rad), ``is_hit`` per ray (its end cell is a hit). False when the scan would grow
+        the map beyond ``max_cells``."""
+        p = self.params
         # Everything in cells from here on.
-        csx, csy = sx * inv, sy * inv
         bx = csx + r * np.cos(a)
         by = csy + r * np.sin(a)
         cx, cy = math.floor(csx), math.floor(csy)
@@ -654,7 +448,7 @@ class OccupancyGrid:
         lby = by - wy0
         # Rays in beam order share their cells near the sensor: cross those once (covered_fraction).
         skip = covered_fraction(r, a) if self.thin_rays else None
-        flat_free = _traverse(csx - wx0, csy - wy0, lbx, lby, side, side, skip)
+        flat_free = traverse(csx - wx0, csy - wy0, lbx, lby, side, side, skip)
         # End cells from the same shifted coordinates as the traversal, so the two always agree.
         flat_hit = np.floor(lby[is_hit]).astype(np.int64) * side + np.floor(lbx[is_hit]).astype(np.int64)
         win = self._win.reshape(-1)
@@ -761,43 +555,11 @@ def build_from_keyframes(keyframes: Iterable[Keyframe], params: Optional[GridPar
     return g
 
 
-@dataclass
-class TrajectoryPoint:
-    """One pose of the mapped trajectory: stamp (s) and ``(x, y, yaw)`` in the map frame."""
-
-    stamp: float
-    x: float
-    y: float
-    yaw: float
-
-
-def interpolate_pose(
-    t: float, t0: float, p0: Sequence[float], t1: float, p1: Sequence[float]
-) -> Tuple[float, float, float]:
-    """Pose at time ``t`` on the straight line between two stamped poses (yaw along the short arc);
-    ``t`` outside ``[t0, t1]`` extrapolates linearly."""
-    if t1 == t0:
-        return float(p1[0]), float(p1[1]), float(p1[2])
-    a = (t - t0) / (t1 - t0)
-    dyaw = (float(p1[2]) - float(p0[2]) + math.pi) % (2 * math.pi) - math.pi
-    yaw = float(p0[2]) + a * dyaw
-    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
-    return (
-        float(p0[0]) + a * (float(p1[0]) - float(p0[0])),
-        float(p0[1]) + a * (float(p1[1]) - float(p0[1])),
-        yaw,
-    )
-
-
 __all__ = [
     "GridParams",
     "GridStats",
     "Keyframe",
     "OccupancyGrid",
-    "RotationGate",
-    "TrajectoryPoint",
     "build_from_keyframes",
-    "interpolate_pose",
     "logit",
-    "trace_rays",
 ]

@@ -8,16 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from algos.grid import (
-    GridParams,
-    Keyframe,
-    OccupancyGrid,
-    RotationGate,
-    build_from_keyframes,
-    interpolate_pose,
-    logit,
-    trace_rays,
-)
+from algos.grid import GridParams, Keyframe, OccupancyGrid, build_from_keyframes, logit
+from algos.raytrace import trace_rays
+from algos.scan_pose import RotationGate, interpolate_pose
 
 
 class ReferenceGrid:

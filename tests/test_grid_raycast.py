@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from algos import grid as G
-from algos.grid import GridParams, OccupancyGrid, logit, trace_rays
+from algos import raytrace as RT
+from algos.grid import GridParams, OccupancyGrid, logit
+from algos.raytrace import trace_rays
 
 
 def cells(start, end, res=1.0):
@@ -259,8 +260,8 @@ def test_thinned_traversal_crosses_exactly_the_cells_of_the_full_one():
         th, r = _random_fan(rng, trial)
         ax, ay = 600.0 + rng.random(), 600.0 + rng.random()
         bx, by = ax + r * np.cos(th), ay + r * np.sin(th)
-        full = G._traverse(ax, ay, bx, by, 1300, 1300)
-        thin = G._traverse(ax, ay, bx, by, 1300, 1300, G.covered_fraction(r, th))
+        full = RT.traverse(ax, ay, bx, by, 1300, 1300)
+        thin = RT.traverse(ax, ay, bx, by, 1300, 1300, RT.covered_fraction(r, th))
         assert np.array_equal(np.unique(full), np.unique(thin)), trial
         full_total += full.size
         thin_total += thin.size
@@ -270,13 +271,13 @@ def test_thinned_traversal_crosses_exactly_the_cells_of_the_full_one():
 def test_covered_fraction_keeps_unbracketed_rays_whole():
     th = np.array([0.0, 0.001, 0.002, 1.5, 1.501])
     r = np.full(5, 400.0)
-    f = G.covered_fraction(r, th)
+    f = RT.covered_fraction(r, th)
     assert f[0] == 0.0 and f[2] == 0.0 and f[4] == 0.0  # ends and the multiples of 2 of the top level
     assert 0.0 < f[1] < 1.0  # between 0 and 0.002 rad: covered up to ~1/0.002 cells less the margin
-    assert f[1] == pytest.approx((min(1 / 0.002, 400.0) - G.COVER_MARGIN) / 400.0)
+    assert f[1] == pytest.approx((min(1 / 0.002, 400.0) - RT.COVER_MARGIN) / 400.0)
     assert f[3] == 0.0  # its bracket (0.002 .. 1.501 rad) is far wider than any cell reach
-    assert G.covered_fraction(np.array([5.0, 0.0, 5.0]), np.array([0.0, 0.001, 0.002]))[1] == 0.0
-    assert G.covered_fraction(np.array([300.0, 300.0, 1.0]), np.array([0.0, 0.001, 0.002]))[1] == 0.0
+    assert RT.covered_fraction(np.array([5.0, 0.0, 5.0]), np.array([0.0, 0.001, 0.002]))[1] == 0.0
+    assert RT.covered_fraction(np.array([300.0, 300.0, 1.0]), np.array([0.0, 0.001, 0.002]))[1] == 0.0
 
 
 def test_integration_is_the_same_with_and_without_thinning():

@@ -38,7 +38,8 @@ from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 import msgspec
 import numpy as np
 
-from algos.grid import GridParams, OccupancyGrid, RotationGate, interpolate_pose
+from algos.grid import GridParams, OccupancyGrid
+from algos.scan_pose import RotationGate, interpolate_pose
 from runtime import mapfiles
 from runtime.aio import wait_event
 from runtime.control import CommandError
