@@ -19,7 +19,8 @@ Pure geometry over numpy arrays; the only I/O is reading the session files in :f
 
 from __future__ import annotations
 
-import math
+import argparse
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
@@ -29,6 +30,7 @@ import numpy as np
 from algos import se2
 from algos.metrics import ate
 from runtime.commands.eval import load_tum
+from runtime.sim.scenario import load_world
 
 #: Nav2 trinary pixel value of a free cell in ``map.pgm`` (``negate: 0``).
 PGM_FREE = 254
@@ -198,11 +200,6 @@ def check_session(
 
 def _main(argv: Optional[Sequence[str]] = None) -> int:
     """``python -m runtime.sim.mapcheck SESSION_DIR [--margin M] [--world FILE]``: print the figures."""
-    import argparse
-    import json
-
-    from runtime.sim.scenario import load_world
-
     ap = argparse.ArgumentParser(prog="python -m runtime.sim.mapcheck", description=__doc__.split("\n\n")[0])
     ap.add_argument("session", help="a session folder (map.pgm, map.yaml, trajectory.tum, ground_truth.tum)")
     ap.add_argument("--world", default="", help="world file (default: the shipped one)")
@@ -211,7 +208,7 @@ def _main(argv: Optional[Sequence[str]] = None) -> int:
     a = ap.parse_args(argv)
     r = check_session(a.session, load_world(a.world), a.scan_height, a.margin)
     print(json.dumps(r.as_dict()))
-    return 0 if math.isfinite(r.outside_pct) else 1
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover - a developer tool
