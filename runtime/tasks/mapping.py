@@ -38,7 +38,8 @@ from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 import msgspec
 import numpy as np
 
-from algos.grid import GridParams, OccupancyGrid, RotationGate, interpolate_pose
+from algos.grid import GridParams, OccupancyGrid
+from algos.scan_pose import RotationGate, interpolate_pose
 from drivers.formats import atomic
 from runtime import mapsave
 from runtime.aio import wait_event
