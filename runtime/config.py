@@ -10,6 +10,9 @@ Why it is built this way:
 * Every problem is reported, not only the first: :func:`parse` repairs what it can (drops the offending
   key, so its default applies) and keeps validating, and :class:`ConfigError` lists each problem with
   its key path, e.g. ``devices.lidar.port: expected int, got str``.
+* ``$VAR`` / ``${VAR}`` and a leading ``~`` are expanded once, here at :func:`load`, in every string
+  value (``$$`` is a literal ``$``), so every user of a path sees the final one and an unset variable
+  is a config error naming its key, not a socket literally called ``${SCOUT_RUN_DIR}/scout.sock``.
 * Devices are a table of named tables, each with a ``type``; the type selects the config struct through
   :mod:`runtime.registry`, so adding a device type never touches this file.
 """
@@ -20,7 +23,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Type
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Type
 
 import msgspec
 
@@ -67,8 +70,53 @@ def load(path: str | os.PathLike) -> ScoutConfig:
         raise ConfigError([f"not UTF-8 text: {e}"], str(p)) from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError([f"TOML syntax error: {e}"], str(p)) from None
+    problems = expand_env(data)
+    if problems:
+        raise ConfigError(problems, str(p))
     cfg = parse(data, source=str(p))
     return msgspec.structs.replace(cfg, source=str(p.resolve()))
+
+
+_VAR = re.compile(r"\$(?:\$|(?P<name>[A-Za-z_][A-Za-z0-9_]*)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)\})")
+
+
+def expand_env(data: Any, prefix: str = "", env: Optional[Mapping[str, str]] = None) -> List[str]:
+    """Expand ``$VAR``, ``${VAR}`` and a leading ``~`` in every string of ``data`` in place
+    (``$$`` stands for ``$``; a ``$`` not followed by a name is kept). Returns one
+    ``key.path: environment variable X is not set`` problem per unset variable, keeping the raw text
+    of that value. Only :func:`load` calls it: a config decoded from elsewhere (a recording's header)
+    is parsed as written, since it may come from another machine."""
+    environ = os.environ if env is None else env
+    problems: List[str] = []
+
+    def one(text: str, key: str) -> str:
+        missing: List[str] = []
+
+        def sub(m: "re.Match[str]") -> str:
+            name = m.group("name") or m.group("braced")
+            if name is None:
+                return "$"
+            if name not in environ:
+                missing.append(name)
+                return m.group(0)
+            return environ[name]
+
+        out = _VAR.sub(sub, text)
+        for name in dict.fromkeys(missing):
+            problems.append(f"{key}: environment variable {name} is not set")
+        return os.path.expanduser(out) if out.startswith("~") else out
+
+    def walk(node: Any, keys: List[Any]) -> None:
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in list(items):
+            if isinstance(v, str):
+                node[k] = one(v, _join(prefix, keys + [k]))
+            elif isinstance(v, (dict, list)):
+                walk(v, keys + [k])
+
+    if isinstance(data, (dict, list)):
+        walk(data, [])
+    return problems
 
 
 def parse(data: Dict[str, Any], source: str = "<config>") -> ScoutConfig:

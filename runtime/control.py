@@ -19,8 +19,6 @@ import stat
 from pathlib import Path
 from typing import Any, Awaitable, Callable, Dict, Optional
 
-from runtime.paths import expand
-
 log = logging.getLogger("scout.control")
 
 Handler = Callable[[Dict[str, Any]], Awaitable[Any]]
@@ -32,7 +30,7 @@ class CommandError(Exception):
 
 class ControlServer:
     def __init__(self, path: str, max_request_bytes: int = 65536, max_clients: int = 16) -> None:
-        self.path = expand(path)
+        self.path = path
         self.max_request_bytes = max_request_bytes
         self.max_clients = max_clients
         self.handlers: Dict[str, Handler] = {}
@@ -202,7 +200,6 @@ class ControlClientError(Exception):
 
 def request(path: str, cmd: str, args: Optional[Dict[str, Any]] = None, timeout: float = 10.0) -> Any:
     """Blocking client used by the CLI: send one request, return ``result`` or raise."""
-    path = expand(path)
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     try:

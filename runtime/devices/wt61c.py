@@ -52,7 +52,6 @@ from drivers.serial_link import SerialLink
 from runtime.control import CommandError
 from runtime.devices.base import DeviceContext
 from runtime.messages import ImuSample
-from runtime.paths import expand
 from runtime.settings.base import DeviceConfig, doc
 
 # -- configuration ------------------------------------------------------------------------------
@@ -194,7 +193,7 @@ class SerialImu(_Publisher):
         self.cfg = cfg
         self.decoder = codec.Wt61cDecoder(ctx.name, cfg.frame, cfg.baud)
         self.link = SerialLink(
-            port or expand(cfg.port),
+            port or cfg.port,
             cfg.baud,
             self._on_data,
             on_connect=self._on_connect,
@@ -534,7 +533,7 @@ async def run_emulator(ctx: DeviceContext) -> None:
     cfg: Wt61cEmulatorConfig = ctx.config
     tmpdir = None
     if cfg.port:
-        path = expand(cfg.port)
+        path = cfg.port
     else:
         tmpdir = tempfile.mkdtemp(prefix="scout-wt61c-")
         path = os.path.join(tmpdir, "tty")

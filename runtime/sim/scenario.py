@@ -133,9 +133,7 @@ def load_world(path: str = "") -> Any:
     from runtime.sim import world as world_mod
 
     if path:
-        from runtime.paths import expand
-
-        return world_mod.World.load(expand(path))
+        return world_mod.World.load(path)
     return world_mod.World.default()
 
 

@@ -43,7 +43,6 @@ from runtime import mapfiles
 from runtime.aio import wait_event
 from runtime.control import CommandError
 from runtime.messages import LaserScan, MappingEvent, Odometry
-from runtime.paths import expand
 from runtime.supervisor import ORDER_SESSION, TaskSpec
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -241,7 +240,7 @@ class MappingSession:
     def __init__(self, app: "App") -> None:
         self.app = app
         self.cfg: "MappingSettings" = app.cfg.mapping
-        self.maps_dir = Path(expand(self.cfg.maps_dir))
+        self.maps_dir = Path(self.cfg.maps_dir)
         self.grid = OccupancyGrid(grid_params(self.cfg))
         self.trajectory = Trajectory()
         self.pairer = PosePairer(self.cfg.pair_tolerance, self.cfg.pair_timeout)

@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Any, Dict, List, Optional
 
 from runtime import __version__
 from runtime.aio import wait_for
-from runtime.paths import expand
 from runtime.recording import RecordingWriter
 from runtime.supervisor import ORDER_SESSION, TaskSpec
 
@@ -29,7 +28,7 @@ log = logging.getLogger("scout.recorder")
 
 
 def recording_path(configured: str, now: Optional[_dt.datetime] = None) -> Path:
-    p = Path(expand(configured))
+    p = Path(configured)
     if p.is_dir():
         stamp = (now or _dt.datetime.now()).strftime("%Y-%m-%dT%H-%M-%S")
         return p / f"{stamp}.scoutrec"
