@@ -7,6 +7,7 @@ import sys
 from typing import List, Optional
 
 from runtime import __version__, registry
+from runtime.commands.common import plain
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in registry.command_modules():
-        p = sub.add_parser(mod.NAME, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
+        p = sub.add_parser(mod.NAME, help=plain(mod.HELP), description=plain(getattr(mod, "DESCRIPTION", mod.HELP)))
         p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS, help="debug logging")
         mod.register(p)
     return parser

@@ -11,6 +11,7 @@ from typing import Any, Dict
 import numpy as np
 
 from runtime.bus import Bus
+from runtime.commands.common import positive_int
 from runtime.messages import ImuSample
 
 NAME = "bus"
@@ -18,8 +19,8 @@ BUDGET = "no budget of its own; reported per message so the 2-D pipeline budget 
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--messages", type=int, default=100_000, help="messages per repetition")
-    p.add_argument("--repeat", type=int, default=5, help="repetitions (the median is reported)")
+    p.add_argument("--messages", type=positive_int, default=100_000, help="messages per repetition")
+    p.add_argument("--repeat", type=positive_int, default=5, help="repetitions (the median is reported)")
 
 
 def _msg(i: int) -> ImuSample:

@@ -27,6 +27,8 @@ from typing import Any, Dict
 
 import msgspec
 
+from runtime.commands.common import nonneg_int, positive_float
+
 NAME = "deskew"
 BUDGET = "handheld walk (yaw rates up to 3 rad/s): odometry ATE with IMU deskew <= 0.5 x ATE without"
 EXPLICIT_ONLY = False
@@ -37,9 +39,9 @@ MODES = ("imu", "constant_velocity", "off")
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=40.0, help="length of the walk (s)")
+    p.add_argument("--seconds", type=positive_float, default=40.0, help="length of the walk (s)")
     p.add_argument("--config", default=str(REPO / "config" / "handheld.toml"), help="profile to take the settings from")
-    p.add_argument("--seed", type=int, default=0, help="walk/noise seed")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="walk/noise seed")
     p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {', '.join(MODES)}")
 
 

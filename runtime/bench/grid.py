@@ -30,6 +30,7 @@ import numpy as np
 
 from algos.grid import GridParams, OccupancyGrid
 from runtime import mapfiles
+from runtime.commands.common import positive_float, positive_int
 
 NAME = "grid"
 BUDGET = (
@@ -39,10 +40,10 @@ BUDGET = (
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scans", type=int, default=200, help="scans timed per case")
-    p.add_argument("--repeat", type=int, default=3, help="saves timed (median reported)")
-    p.add_argument("--size", type=float, default=200.0, help="side of the big map (m)")
-    p.add_argument("--resolution", type=float, default=0.05, help="cell size (m)")
+    p.add_argument("--scans", type=positive_int, default=200, help="scans timed per case")
+    p.add_argument("--repeat", type=positive_int, default=3, help="saves timed (median reported)")
+    p.add_argument("--size", type=positive_float, default=200.0, help="side of the big map (m)")
+    p.add_argument("--resolution", type=positive_float, default=0.05, help="cell size (m)")
     p.add_argument("--dir", default=None, help="folder for the save test (default: a temp folder)")
 
 

@@ -22,14 +22,16 @@ import tempfile
 import time
 from typing import Any, Dict, List
 
+from runtime.commands.common import nonneg_float, positive_float
+
 NAME = "imu"
 BUDGET = "WT61C codec >= 10x its 100 Hz line rate; sample age p99 below two frame periods (20 ms) on an idle loop"
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=5.0, help="duration of each scenario (default 5 s)")
-    p.add_argument("--block-ms", type=float, default=8.0, help="loaded scenario: loop held this long ...")
-    p.add_argument("--period-ms", type=float, default=25.0, help="... every this often")
+    p.add_argument("--seconds", type=positive_float, default=5.0, help="duration of each scenario (default 5 s)")
+    p.add_argument("--block-ms", type=nonneg_float, default=8.0, help="loaded scenario: loop held this long ...")
+    p.add_argument("--period-ms", type=positive_float, default=25.0, help="... every this often")
 
 
 def _pct(xs: List[float], q: float) -> float:

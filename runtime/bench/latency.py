@@ -56,6 +56,7 @@ from runtime.bench._common import (
     summary_ms,
     verdict,
 )
+from runtime.commands.common import nonneg_float, positive_float
 
 NAME = "latency"
 BUDGET = "Lakibeam scan's last packet -> drive command written to the Arduino pty p99 <= 20 ms; loop stall p99 <= 10 ms (Mid-360 at full rate)"
@@ -68,10 +69,10 @@ log = logging.getLogger("scout.bench.latency")
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=60.0, help="measured time after the warm-up (default 60 s)")
-    p.add_argument("--warmup", type=float, default=5.0, help="seconds after all devices connect before measuring")
-    p.add_argument("--period", type=float, default=1.2, help="pop-up obstacle period (s)")
-    p.add_argument("--on", type=float, default=0.6, help="pop-up obstacle present this long per period (s)")
+    p.add_argument("--seconds", type=positive_float, default=60.0, help="measured time after the warm-up (default 60 s)")
+    p.add_argument("--warmup", type=nonneg_float, default=5.0, help="seconds after all devices connect before measuring")
+    p.add_argument("--period", type=positive_float, default=1.2, help="pop-up obstacle period (s)")
+    p.add_argument("--on", type=nonneg_float, default=0.6, help="pop-up obstacle present this long per period (s)")
     p.add_argument("--no-mid360", action="store_true", help="without the Mid-360 twin (its load is the point)")
     p.add_argument("--no-mapping", action="store_true", help="without a mapping session")
     p.add_argument("--loop", default="auto", choices=("auto", "uvloop", "asyncio"), help="event loop")

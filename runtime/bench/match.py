@@ -28,6 +28,8 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from runtime.commands.common import nonneg_int, positive_int
+
 NAME = "match"
 BUDGET = "PL-ICP scan-to-scan within 2x of CSM (0.22 ms aces 180 beams, 0.62 ms fr079 360, 0.67 ms mit-csail 361)"
 
@@ -44,8 +46,8 @@ CSM = {
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", default=None, metavar="LOG", help=f"CARMEN log (default: {DEFAULT_LOG.name} of the shared data)")
     p.add_argument("--config", metavar="PATH", default=None, help="take [odometry] from this config (default: built-in)")
-    p.add_argument("--iterations", type=int, default=None, help="iteration cap (default: [odometry.icp] max_iterations)")
-    p.add_argument("--limit", type=int, default=0, help="match only the first N pairs (0 = all)")
+    p.add_argument("--iterations", type=positive_int, default=None, help="iteration cap (default: [odometry.icp] max_iterations)")
+    p.add_argument("--limit", type=nonneg_int, default=0, help="match only the first N pairs (0 = all)")
     p.add_argument("--relations", metavar="FILE", default=None, help="relations to score the chained trajectory (default: next to the log)")
 
 

@@ -39,6 +39,7 @@ from runtime.bench._common import (
     to_toml,
     verdict,
 )
+from runtime.commands.common import positive_float
 
 NAME = "memory"
 BUDGET = "peak RSS of scout run after --seconds (default 600) with a mapping session: handheld <= 150 MB, with the Mid-360 <= 300 MB"
@@ -48,9 +49,9 @@ BUDGETS_MB = {"handheld": 150.0, "mid360": 300.0}
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=600.0, help="run length per profile (default 600 s)")
+    p.add_argument("--seconds", type=positive_float, default=600.0, help="run length per profile (default 600 s)")
     p.add_argument("--profile", choices=("handheld", "mid360", "both"), default="both", help="which profile(s)")
-    p.add_argument("--interval", type=float, default=1.0, help="RSS sampling period (s)")
+    p.add_argument("--interval", type=positive_float, default=1.0, help="RSS sampling period (s)")
     p.add_argument("--no-mapping", action="store_true", help="do not start a mapping session")
 
 

@@ -41,6 +41,7 @@ from typing import Any, Dict, List, Tuple
 import numpy as np
 
 from runtime.bench._common import machine, verdict
+from runtime.commands.common import nonneg_int, positive_float, positive_int
 
 NAME = "pipeline-2d"
 BUDGET = "handheld 2D pipeline (WT61C 100 Hz + Lakibeam 1440 beams at 10 Hz: decode, imu, deskew, odometry, grid, obstacles) >= 25x real time on one core"
@@ -52,10 +53,10 @@ HOST0 = 1000.0  # host monotonic time of simulated time 0
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=60.0, help="length of the generated session (s of the walk; past one 53 s lap the walk goes round again)")
+    p.add_argument("--seconds", type=positive_float, default=60.0, help="length of the generated session (s of the walk; past one 53 s lap the walk goes round again)")
     p.add_argument("--config", default=str(REPO / "config" / "handheld.toml"), help="profile to take the settings from")
-    p.add_argument("--seed", type=int, default=0, help="noise seed")
-    p.add_argument("--repeat", type=int, default=1, help="timed passes over the session (the median is reported)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="noise seed")
+    p.add_argument("--repeat", type=positive_int, default=1, help="timed passes over the session (the median is reported)")
 
 
 def walk_scenario(seed: int = 0) -> Any:

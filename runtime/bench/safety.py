@@ -29,6 +29,7 @@ import argparse
 import statistics
 import tempfile
 
+from runtime.commands.common import positive_int
 from runtime.emulators.arduino import ArduinoEmulator, Firmware
 from runtime.emulators.lakibeam import LakibeamEmulator, RealTime
 from runtime.sim.world import World
@@ -223,7 +224,7 @@ EXPLICIT_ONLY = True  # runs a service process for a minute: only when asked for
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cycles", type=int, default=40, help="obstacle appearances to time")
+    p.add_argument("--cycles", type=positive_int, default=40, help="obstacle appearances to time")
     p.add_argument("--frequency", type=int, default=10, choices=(10, 20, 25, 30), help="LiDAR scan rate (Hz)")
     p.add_argument("--loop", default="auto", choices=("auto", "uvloop", "asyncio"), help="event loop of the service")
 

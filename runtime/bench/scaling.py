@@ -38,6 +38,7 @@ from typing import Any, Dict, List, Sequence, Tuple
 import numpy as np
 
 from runtime.bench._common import machine
+from runtime.commands.common import positive_float, positive_int
 
 NAME = "scaling"
 BUDGET = "no budget: growth stated (grid update vs map area ~ flat, save ~ linear in cells, matching ~ linear in beams)"
@@ -47,9 +48,9 @@ EXPLICIT_ONLY = True  # grows and saves maps up to 200 m x 200 m: a minute or tw
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sizes", default="25,50,100,200", help="map sides (m), comma-separated")
     p.add_argument("--beams", default="180,360,720,1440,2880", help="beam counts, comma-separated")
-    p.add_argument("--scans", type=int, default=60, help="scans timed per map size / matches per beam count")
-    p.add_argument("--repeat", type=int, default=3, help="saves timed per size (median)")
-    p.add_argument("--resolution", type=float, default=0.05, help="grid cell (m)")
+    p.add_argument("--scans", type=positive_int, default=60, help="scans timed per map size / matches per beam count")
+    p.add_argument("--repeat", type=positive_int, default=3, help="saves timed per size (median)")
+    p.add_argument("--resolution", type=positive_float, default=0.05, help="grid cell (m)")
     p.add_argument("--dir", default=None, help="folder for the saves (default: a temp folder)")
 
 

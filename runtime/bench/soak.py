@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 from runtime.bench._common import LagProbe, machine, proc_memory, summary_ms
+from runtime.commands.common import nonneg_float, nonneg_int, positive_float
 
 NAME = "soak"
 BUDGET = "no growth: after --seconds (default 3600) of operation, chain latency p99, loop stall p99, RSS, mailbox depths and drops of the last minute within noise of the first"
@@ -61,17 +62,17 @@ FLOORS = {"latency_p99_ms": 2.0, "stall_p99_ms": 2.0, "stall_own_p99_ms": 2.0, "
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=3600.0, help="length of the run (default 3600 s)")
-    p.add_argument("--window", type=float, default=60.0, help="comparison window (default 60 s)")
+    p.add_argument("--seconds", type=positive_float, default=3600.0, help="length of the run (default 3600 s)")
+    p.add_argument("--window", type=positive_float, default=60.0, help="comparison window (default 60 s)")
     p.add_argument(
         "--obstacles", default="halt", choices=("halt", "popup"),
         help="halt (default): --halts world-fixed obstacles per lap that the rover halts for, as scout demo "
         "--profile rover; popup: the latency rig's panel riding in front of the rover (--period, --on), which "
         "the scripted rover drives on with (a stress case for the laser-only odometry: see docs/benchmarks.md)",
     )
-    p.add_argument("--halts", type=int, default=12, help="obstacles per lap with --obstacles halt (default 12: one every 7 s, each standing 2 s)")
-    p.add_argument("--period", type=float, default=1.2, help="pop-up obstacle period (s), --obstacles popup")
-    p.add_argument("--on", type=float, default=0.6, help="pop-up obstacle present this long per period (s), --obstacles popup")
+    p.add_argument("--halts", type=nonneg_int, default=12, help="obstacles per lap with --obstacles halt (default 12: one every 7 s, each standing 2 s)")
+    p.add_argument("--period", type=positive_float, default=1.2, help="pop-up obstacle period (s), --obstacles popup")
+    p.add_argument("--on", type=nonneg_float, default=0.6, help="pop-up obstacle present this long per period (s), --obstacles popup")
     p.add_argument("--no-mid360", action="store_true", help="without the Mid-360 twin")
     p.add_argument("--no-mapping", action="store_true", help="without a mapping session")
     p.add_argument("--twins", default="process", choices=("process", "inprocess"), help="see scout bench latency --help")

@@ -37,6 +37,7 @@ from typing import Any, Dict, List, Tuple
 import numpy as np
 
 from runtime.bench._common import PopupWorld, machine, rover_sim_settings
+from runtime.commands.common import nonneg_float, nonneg_int, positive_float
 
 NAME = "soak-offline"
 BUDGET = "no growth of the map structures (odometry archive, grid tiles, map box) once the course is covered; offline, many times real time"
@@ -46,14 +47,14 @@ HOST0 = 1000.0  # host time of simulated time 0
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=1800.0, help="simulated seconds (default 1800; a lap of the drive is 91 s, 115.6 s with --halts 12)")
-    p.add_argument("--window", type=float, default=0.0, help="report window in simulated seconds (default 0: one lap of the drive)")
-    p.add_argument("--period", type=float, default=1.2, help="pop-up panel period (s), as scout bench soak")
-    p.add_argument("--on", type=float, default=0.6, help="pop-up panel present this long per period (s)")
+    p.add_argument("--seconds", type=positive_float, default=1800.0, help="simulated seconds (default 1800; a lap of the drive is 91 s, 115.6 s with --halts 12)")
+    p.add_argument("--window", type=nonneg_float, default=0.0, help="report window in simulated seconds (default 0: one lap of the drive)")
+    p.add_argument("--period", type=positive_float, default=1.2, help="pop-up panel period (s), as scout bench soak")
+    p.add_argument("--on", type=nonneg_float, default=0.6, help="pop-up panel present this long per period (s)")
     p.add_argument("--no-popup", action="store_true", help="without the pop-up panel (the control)")
-    p.add_argument("--halts", type=int, default=0, metavar="N",
+    p.add_argument("--halts", type=nonneg_int, default=0, metavar="N",
                    help="instead of the panel, N world-fixed obstacles per lap that the rover halts for (as scout demo --profile rover)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="noise seed")
 
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:

@@ -1,14 +1,112 @@
-"""Helpers shared by CLI commands: config loading with clean errors, control-socket calls."""
+"""Helpers shared by CLI commands: config loading with clean errors, control-socket calls, checked
+numeric argument types and plain-text help.
+
+The argument types live here so that every command (and every device's ``scout decode`` options)
+rejects an out-of-range number the same way, before anything runs: ``scout demo --duration -5`` used
+to run, save a 1x1 map and move ``maps/latest`` to it.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import re
 import sys
-from typing import Any, Dict, Optional
+from typing import Any, Callable, Dict, Optional
 
 from runtime import config as config_mod
 from runtime.control import ControlClientError, request
+
+# -- numeric argument types (argparse ``type=``) --------------------------------------------------------
+
+
+def _parse_number(text: str, kind: type) -> Any:
+    try:
+        v = kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if kind is float and not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def finite_float(text: str) -> float:
+    """Any finite number (an angle, an offset)."""
+    return float(_parse_number(text, float))
+
+
+def positive_float(text: str) -> float:
+    """A number > 0 (durations, periods, rates, sizes)."""
+    v = finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    """A number >= 0 (0 usually meaning "off" or "automatic")."""
+    v = finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1 (counts, repetitions)."""
+    v = int(_parse_number(text, int))
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return v
+
+
+def nonneg_int(text: str) -> int:
+    """An integer >= 0 (seeds, limits where 0 means "no limit")."""
+    v = int(_parse_number(text, int))
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    return v
+
+
+def int_range(lo: int, hi: int) -> Callable[[str], int]:
+    """An integer in ``lo..hi`` (a UDP port, a PWM duty)."""
+
+    def parse(text: str) -> int:
+        v = int(_parse_number(text, int))
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer {lo}..{hi}, got {text!r}")
+        return v
+
+    parse.__name__ = f"int_{lo}_{hi}"
+    return parse
+
+
+#: The ``type=`` functions above; a test checks every numeric CLI option uses one of them.
+NUMBER_TYPES = (finite_float, positive_float, nonneg_float, positive_int, nonneg_int)
+port_number = int_range(1, 65535)
+
+# -- help text -------------------------------------------------------------------------------------------
+
+_ROLE = re.compile(r":(?:class|func|meth|mod|attr|data|obj|exc|ref|doc):`(?P<tilde>~?)(?P<target>[^`]*)`")
+_LITERAL = re.compile(r"``(.+?)``", re.S)
+
+
+def _role(m: "re.Match[str]") -> str:
+    target = m.group("target")
+    return target.rsplit(".", 1)[-1] if m.group("tilde") else target
+
+
+def plain(text: str) -> str:
+    """Module docstrings (several commands' ``DESCRIPTION``) as plain text for ``--help``: a reST
+    role becomes its target (``:class:`~a.B``` -> ``B``, as Sphinx shows it), a double-backtick
+    literal loses its backticks. One helper, applied by :func:`runtime.cli.build_parser` to every
+    command's help and description."""
+    return _LITERAL.sub(lambda m: m.group(1), _ROLE.sub(_role, text))
+
+
+# -- config and the control socket ----------------------------------------------------------------------
 
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:
@@ -20,13 +118,29 @@ def add_config_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def config_hint(given: Optional[str]) -> str:
+    """What to do when the default config cannot be read: where the path came from and how to pick
+    another one (empty when the path was given explicitly)."""
+    if given:
+        return ""
+    env = os.environ.get("SCOUT_CONFIG")
+    origin = f"$SCOUT_CONFIG={env}" if env else f"the default {config_mod.DEFAULT_CONFIG_PATH}"
+    return (
+        f"scout: no --config given, so {origin} was used; pass --config PATH or set $SCOUT_CONFIG "
+        "(config/handheld.toml, config/rover.toml and config/sim.toml in the source tree are examples)"
+    )
+
+
 def load_config(path: Optional[str]) -> Any:
-    """Load the config or exit 1 with every problem printed."""
-    path = path or config_mod.default_config_path()
+    """Load the config or exit 1 with every problem printed (and, when the default file could not be
+    read, how to name another one)."""
     try:
-        return config_mod.load(path)
+        return config_mod.load(path or config_mod.default_config_path())
     except config_mod.ConfigError as e:
         print(e.report(), file=sys.stderr)
+        hint = config_hint(path) if any("cannot read config file" in p for p in e.problems) else ""
+        if hint:
+            print(hint, file=sys.stderr)
         raise SystemExit(1)
 
 

@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+from runtime.commands.common import nonneg_int, positive_float
+
 NAME = "demo"
 HELP = "run the whole runtime against emulated devices in a simulated world; save a map; print a summary"
 DESCRIPTION = __doc__.split("\n\n")[1].replace("\n", " ") if __doc__ else HELP
@@ -34,12 +36,12 @@ LATENCY_PATHS = ("scan->odometry", "odom->mapping", "scan->obstacles", "obstacle
 def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", default="maps", help="folder for the session folder (default: ./maps)")
     p.add_argument("--profile", choices=["handheld", "rover"], default="handheld", help="what to simulate")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="simulated seconds to run (default: one pass of the scripted motion, at most 90 s)")
-    p.add_argument("--speed", type=float, default=1.0, metavar="N",
+    p.add_argument("--speed", type=positive_float, default=1.0, metavar="N",
                    help="simulated seconds per host second, where the emulators allow it (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--seed", type=int, default=0, help="noise/sway seed")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="noise/sway seed")
     p.set_defaults(func=main)
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.commands.common import add_config_arg, call, print_json
+from runtime.commands.common import add_config_arg, call, int_range, print_json
 
 NAME = "drive"
 HELP = "manual drive override on a running rover: stop, resume, forward N, backward N, status"
@@ -18,16 +18,6 @@ DESCRIPTION = (
     "'forward N' / 'backward N' drive at PWM duty N (0..255), still capped by the obstacle policy "
     "and stopped by every failsafe (stale perception, CRITICAL, loop stall, failed chain task)."
 )
-
-
-def _speed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"speed must be an integer 0..255, got {text!r}") from None
-    if not 0 <= v <= 255:
-        raise argparse.ArgumentTypeError(f"speed must be 0..255, got {v}")
-    return v
 
 
 def _sub_config(s: argparse.ArgumentParser) -> None:
@@ -46,7 +36,7 @@ def register(p: argparse.ArgumentParser) -> None:
     s.set_defaults(func=main)
     for name in ("forward", "backward"):
         s = sub.add_parser(name, help=f"drive {name} at duty N (0..255), failsafes still apply")
-        s.add_argument("speed", type=_speed, metavar="N")
+        s.add_argument("speed", type=int_range(0, 255), metavar="N", help="PWM duty 0..255 (capped by the obstacle policy)")
         _sub_config(s)
         s.set_defaults(func=main)
     s = sub.add_parser("status", help="mode, command, failsafe reasons")

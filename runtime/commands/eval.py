@@ -21,6 +21,7 @@ from typing import Any, Tuple
 import numpy as np
 
 from algos.metrics import Relations, ate, relation_metric, rpe
+from runtime.commands.common import positive_float
 
 NAME = "eval"
 HELP = "accuracy of a trajectory: Kümmerle relation metric (--relations) or ATE/RPE (--ground-truth); JSON"
@@ -79,10 +80,10 @@ def register(p: argparse.ArgumentParser) -> None:
     g.add_argument("--relations", metavar="FILE", help="reference relations (t1 t2 x y z roll pitch yaw)")
     g.add_argument("--ground-truth", metavar="FILE", dest="ground_truth", help="ground-truth trajectory (TUM)")
     p.add_argument(
-        "--tolerance", type=float, default=None, metavar="S",
+        "--tolerance", type=positive_float, default=None, metavar="S",
         help="largest stamp difference for an association (default 0.001 s for relations, 0.02 s for TUM)",
     )
-    p.add_argument("--delta", type=float, default=1.0, metavar="S", help="RPE step with --ground-truth (default 1 s)")
+    p.add_argument("--delta", type=positive_float, default=1.0, metavar="S", help="RPE step with --ground-truth (default 1 s)")
     p.set_defaults(func=main)
 
 

@@ -38,9 +38,9 @@ def register(p: argparse.ArgumentParser) -> None:
             sp.add_argument("--device", default="", help="IMU device name (default: the primary one)")
             sp.add_argument("--force", action="store_true", help="send even if the IMU is moving or its state is unknown")
         if name == "mount":
-            sp.add_argument("mounting", choices=["horizontal", "vertical"])
+            sp.add_argument("mounting", choices=["horizontal", "vertical"], help="how the IMU is installed")
         if name == "baud":
-            sp.add_argument("baud", type=int, choices=[9600, 115200])
+            sp.add_argument("baud", type=int, choices=[9600, 115200], help="new line rate (the WT61C knows these two)")
         sp.set_defaults(func=main, imu_action=name)
     p.set_defaults(func=_usage)
 

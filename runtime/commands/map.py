@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from runtime.commands.common import add_config_arg, call, print_json
+from runtime.commands.common import add_config_arg, call, positive_float, print_json
 
 NAME = "map"
 HELP = "start, stop, save or inspect the mapping session of the running service"
@@ -38,7 +38,7 @@ def register(p: argparse.ArgumentParser) -> None:
         add_config_arg(sp)
         sp.add_argument("--json", action="store_true", help="print the service's reply as JSON")
         sp.add_argument(
-            "--timeout", type=float, default=60.0, metavar="S", help="how long to wait for the reply (saves can take a while)"
+            "--timeout", type=positive_float, default=60.0, metavar="S", help="how long to wait for the reply (saves can take a while)"
         )
         sp.set_defaults(func=main)
     p.set_defaults(func=_usage, parser=p)

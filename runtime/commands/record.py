@@ -9,7 +9,7 @@ import msgspec
 
 from runtime import log as logsetup
 from runtime import loop as loopmod
-from runtime.commands.common import add_config_arg, load_config
+from runtime.commands.common import add_config_arg, load_config, positive_float
 
 NAME = "record"
 HELP = "run the service and capture every driver's raw input to FILE, for exact replay"
@@ -22,7 +22,7 @@ DESCRIPTION = (
 def register(p: argparse.ArgumentParser) -> None:
     add_config_arg(p)
     p.add_argument("--out", metavar="FILE", required=True, help="recording file to write")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="stop after S seconds")
     p.set_defaults(func=main)
 
 

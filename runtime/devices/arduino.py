@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Dict, List, Literal, Optional
 from drivers import arduino as codec
 from drivers.serial_link import SerialLink
 from runtime.aio import wait_event
+from runtime.commands.common import positive_int
 from runtime.messages import DriveCommand
 from runtime.settings.base import DeviceConfig, doc
 from runtime.stats import Window
@@ -460,7 +461,7 @@ def add_decode_args(p: Any) -> None:
         default="device",
         help="device: replies from the Arduino (default); host: commands written to it",
     )
-    p.add_argument("--max-line", type=int, default=codec.DEFAULT_MAX_LINE, help="reply line cap (bytes)")
+    p.add_argument("--max-line", type=positive_int, default=codec.DEFAULT_MAX_LINE, help="reply line cap (bytes)")
 
 
 def decode(args: Any) -> int:

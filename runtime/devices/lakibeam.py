@@ -51,6 +51,7 @@ import numpy as np
 from drivers import lakibeam as lk
 from drivers.lakibeam_http import AsyncLakibeamHttp, HttpError, LakibeamHttp, compare_overview
 from drivers.udp_link import UdpLink, normalize_ip
+from runtime.commands.common import finite_float, nonneg_float, port_number, positive_int
 from runtime.messages import LaserScan, MappingEvent
 from runtime.settings.base import DeviceConfig, doc
 from runtime.stats import RateMeter, Window
@@ -521,12 +522,13 @@ async def run_emulator(ctx: "DeviceContext") -> None:
 
 def add_decode_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", default="auto", help="0.25, 0.1 or auto (from the first valid packet)")
-    p.add_argument("--frequency", type=int, default=25, help="nominal scan frequency (a starting guess; it is measured)")
+    p.add_argument("--frequency", type=positive_int, default=25, help="nominal scan frequency (a starting guess; it is measured)")
     p.add_argument("--device-ip", default=None, help="pcap: keep only datagrams from this address")
-    p.add_argument("--port", type=int, default=None, help="pcap: keep only datagrams to this UDP port")
-    p.add_argument("--max-missing-packets", type=float, default=2.0)
-    p.add_argument("--yaw", type=float, default=0.0, help="mounting yaw (rad)")
-    p.add_argument("--upside-down", action="store_true")
+    p.add_argument("--port", type=port_number, default=None, help="pcap: keep only datagrams to this UDP port")
+    p.add_argument("--max-missing-packets", type=nonneg_float, default=2.0,
+                   help="drop a turn missing more packets' worth of beams than this (as the config key; default 2)")
+    p.add_argument("--yaw", type=finite_float, default=0.0, help="mounting yaw (rad)")
+    p.add_argument("--upside-down", action="store_true", help="sensor mounted upside down (rolled 180 deg, applied before --yaw)")
     p.add_argument("--no-arrays", action="store_true", help="omit ranges/intensities/time_offsets (summary lines)")
 
 

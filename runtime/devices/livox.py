@@ -42,6 +42,7 @@ from drivers import livox as codec
 from drivers import livox_control as lc
 from drivers.udp_link import UdpLink, normalize_ip
 from runtime.aio import wait_for
+from runtime.commands.common import positive_float
 from runtime.messages import ImuSample, PointCloud
 from runtime.settings.base import DeviceConfig, doc
 
@@ -694,7 +695,7 @@ _TWINS: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
 def add_decode_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", action="store_true", help="one object per assembled frame instead of per packet")
     p.add_argument("--device-ip", default="", help="only packets from this source (pcap); default: every source")
-    p.add_argument("--frame-period", type=float, default=0.1, help="frame period for --frames (s, default 0.1)")
+    p.add_argument("--frame-period", type=positive_float, default=0.1, help="frame period for --frames (s, default 0.1)")
     p.add_argument("--no-points", action="store_true", help="counts and times only, no point arrays")
 
 

@@ -49,6 +49,7 @@ import msgspec
 from drivers import wit_i2c
 from drivers import wt61c as codec
 from drivers.serial_link import SerialLink
+from runtime.commands.common import nonneg_float, positive_int
 from runtime.control import CommandError
 from runtime.devices.base import DeviceContext
 from runtime.messages import ImuSample
@@ -580,10 +581,10 @@ async def run_emulator(ctx: DeviceContext) -> None:
 
 
 def add_decode_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--baud", type=int, default=115200, help="line rate of the capture (for stamping; default 115200)")
+    p.add_argument("--baud", type=positive_int, default=115200, help="line rate of the capture (for stamping; default 115200)")
     p.add_argument(
         "--rate",
-        type=float,
+        type=nonneg_float,
         default=0.0,
         help="stamp the n-th sample n/RATE s (captures without host times); default: from byte offsets at --baud",
     )
