@@ -64,9 +64,11 @@ def test_map_commands_and_sigterm_while_mapping(tmp_path, loop):
         folder = Path(st["folder"])
         r = scout("map", "save", "--config", str(cfg))
         assert r.returncode == 0 and "saved: " + str(folder) in r.stdout
-        r = scout("status", "--config", str(cfg))
+        r = scout("status", "--json", "--config", str(cfg))
         full = json.loads(r.stdout)
         assert full["mapping"]["state"] == "mapping" and "map: mapping" in full["summary"]
+        r = scout("status", "--config", str(cfg))  # the human block by default
+        assert r.returncode == 0 and "mapping: mapping; session " in r.stdout and "loop stall: p50" in r.stdout
         (folder / "session.json").unlink()  # so the file we check next comes from the SIGTERM save
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=30)

@@ -42,7 +42,7 @@ def test_run_status_sigterm(tmp_path, loop):
     try:
         first = rx.recv(4096).decode()
         assert first.startswith("READY=1"), first
-        out = subprocess.run(cmd + ["status", "--config", str(REPO / "config" / "sim.toml")],
+        out = subprocess.run(cmd + ["status", "--json", "--config", str(REPO / "config" / "sim.toml")],
                              cwd=REPO, env=env, capture_output=True, text=True, timeout=30)
         assert out.returncode == 0, out.stderr
         st = json.loads(out.stdout)
