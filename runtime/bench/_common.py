@@ -425,3 +425,79 @@ def verdict(value: Optional[float], budget: float, higher_is_better: bool = Fals
         return "n/a"
     ok = value >= budget if higher_is_better else value <= budget
     return "pass" if ok else "FAIL"
+
+
+# -- the shape every benchmark reports in: figures beside budgets, one verdict each ----------------------
+#
+# A benchmark module's ``run(args)`` returns its figures (a dict, as detailed as it likes) and its
+# ``checks(figures)`` turns them into rows made with :func:`check`; :func:`run_bench` wraps both in
+# the one envelope ``scout bench`` prints (a table, or JSON with --json) and judges (--strict).
+
+PASS, FAIL, INFO, NA, ERROR = "PASS", "FAIL", "INFO", "N/A", "ERROR"
+#: The overall verdict is the first of these that any row has (INFO: figures without a budget).
+_RANK = (ERROR, FAIL, NA, PASS, INFO)
+
+
+def check(figure: str, value: Any, unit: str = "", *, limit: Optional[float] = None, higher_is_better: bool = False,
+          budget: str = "", ok: Optional[bool] = None) -> Dict[str, Any]:
+    """One row: ``figure`` measured as ``value`` ``unit`` against its budget.
+
+    With ``limit`` the verdict is computed (``value <= limit``, or ``>=`` with ``higher_is_better``)
+    and the budget text written from it; with ``ok`` the benchmark judged it itself (``budget`` says
+    the rule, e.g. the soak's "<= first + tolerance"); with neither the row is a figure without a
+    budget (INFO). A budgeted figure that was not measured (None, nan; or ``ok`` None) is N/A, never
+    a pass."""
+    if limit is not None:
+        budget = budget or f"{'>=' if higher_is_better else '<='} {_fmt(limit)}{' ' + unit if unit else ''}"
+        v = verdict(value if isinstance(value, (int, float)) else None, limit, higher_is_better)
+        result = {"pass": PASS, "FAIL": FAIL}.get(v, NA)
+    elif budget and (value is None or ok is None):
+        result = NA
+    elif ok is not None:
+        result = PASS if ok else FAIL
+    else:
+        result = INFO
+    return {"figure": figure, "value": value, "unit": unit, "budget": budget, "verdict": result}
+
+
+def overall(checks: Sequence[Dict[str, Any]]) -> str:
+    """The verdict of a list of rows (:data:`_RANK` order); INFO when nothing has a budget."""
+    seen = {c.get("verdict") for c in checks}
+    return next((v for v in _RANK if v in seen), INFO)
+
+
+def run_bench(mod: Any, args: Any) -> Dict[str, Any]:
+    """Run one benchmark module; ``{"bench", "budget", "verdict", "checks", "figures"}`` (+ ``error``).
+    A benchmark that raises is an ERROR row, so one broken benchmark does not hide the others."""
+    env: Dict[str, Any] = {"bench": mod.NAME, "budget": getattr(mod, "BUDGET", "")}
+    try:
+        figures = mod.run(args)
+        rows = list(mod.checks(figures)) if hasattr(mod, "checks") else []
+    except Exception as e:  # noqa: BLE001 - reported as the benchmark's verdict
+        env.update(verdict=ERROR, checks=[], figures={}, error=f"{type(e).__name__}: {e}")
+        return env
+    env.update(verdict=overall(rows), checks=rows, figures=figures)
+    return env
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return "-" if math.isnan(v) else f"{v:.4g}" if abs(v) < 1e5 else f"{v:.0f}"
+    return "-" if v is None else str(v)
+
+
+def format_result(env: Dict[str, Any]) -> str:
+    """The human table of one benchmark: figure, value, budget, verdict per row, then the verdict."""
+    rows = [(c["figure"], f"{_fmt(c['value'])}{' ' + c['unit'] if c.get('unit') and c['value'] is not None else ''}",
+             c.get("budget") or "-", c["verdict"]) for c in env.get("checks", [])]
+    lines = [f"== {env['bench']}: {env.get('budget', '')}"]
+    if rows:
+        w = [max(len(r[i]) for r in rows + [("figure", "value", "budget", "verdict")]) for i in range(3)]
+        lines.append(f"   {'figure':<{w[0]}}  {'value':>{w[1]}}  {'budget':<{w[2]}}  verdict")
+        lines += [f"   {f:<{w[0]}}  {v:>{w[1]}}  {b:<{w[2]}}  {r}" for f, v, b, r in rows]
+    if env.get("error"):
+        lines.append(f"   error: {env['error']}")
+    lines.append(f"   => {env['verdict']}")
+    return "\n".join(lines)

@@ -6,11 +6,12 @@ import argparse
 import asyncio
 import statistics
 import time
-from typing import Any, Dict
+from typing import Any, Dict, List
 
 import numpy as np
 
 from runtime.bus import Bus
+from runtime.bench._common import check
 from runtime.commands.common import positive_int
 from runtime.messages import ImuSample
 
@@ -98,3 +99,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     out["repeat"] = reps
     out["numpy"] = np.__version__
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    """Figures only: the bus has no budget of its own."""
+    return [check(k.replace("_us_", " ").replace("_", " "), v, "us/msg") for k, v in fig.items() if k.startswith("publish")]

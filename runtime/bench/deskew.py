@@ -23,10 +23,11 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any, Dict, List
 
 import msgspec
 
+from runtime.bench._common import check
 from runtime.commands.common import nonneg_int, positive_float
 
 NAME = "deskew"
@@ -91,3 +92,10 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         out["verdict"] = verdict(ratio, TARGET_RATIO, higher_is_better=False)
     out["machine"] = machine()
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = [check(f"odometry ATE rmse, deskew {m}", r.get("ate_rmse_m"), "m") for m, r in fig.get("modes", {}).items()]
+    if "target_ratio" in fig:
+        rows.append(check("ATE with IMU deskew / without", fig.get("ratio_imu_over_off"), limit=fig["target_ratio"]))
+    return rows

@@ -30,6 +30,7 @@ import numpy as np
 
 from algos.grid import GridParams, OccupancyGrid
 from runtime import mapfiles
+from runtime.bench._common import check
 from runtime.commands.common import positive_float, positive_int
 
 NAME = "grid"
@@ -222,3 +223,14 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "save_stall_p99_under_10_ms": out["save"]["loop_stall_ms_during_save"]["p99"] <= 10.0,
     }
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = [check(f"update per scan, {case}: 200 m map / 20 m map", r.get("big_over_small"), budget="within 1 +- 0.2",
+                  ok=bool(r.get("flat_within_20pct"))) for case, r in fig.get("flatness", {}).items()]
+    save = fig.get("save", {})
+    rows.append(check("save of the big map (median)", save.get("save_s_median"), "s", budget="< 1 s",
+                      ok=bool(save.get("under_1_s"))))
+    rows.append(check("loop stall during the save, p99", (save.get("loop_stall_ms_during_save") or {}).get("p99"), "ms",
+                      limit=10.0))
+    return rows

@@ -22,6 +22,7 @@ import tempfile
 import time
 from typing import Any, Dict, List
 
+from runtime.bench._common import check
 from runtime.commands.common import nonneg_float, positive_float
 
 NAME = "imu"
@@ -132,3 +133,16 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         except OSError:
             pass
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = [check("WT61C codec, multiple of its line rate", (fig.get("codec") or {}).get("x_line_rate"), "x",
+                  limit=10.0, higher_is_better=True)]
+    idle = fig.get("idle") or {}
+    rows.append(check("idle loop: sample age p99 (from the reading's time)",
+                      (idle.get("age_vs_sample_time_ms") or {}).get("p99"), "ms", limit=20.0))
+    rows.append(check("idle loop: sample age p99 (from its stamp)", (idle.get("age_vs_stamp_ms") or {}).get("p99"), "ms"))
+    for k, r in fig.items():
+        if k.startswith("loaded_") and isinstance(r, dict):
+            rows.append(check(f"{k.replace('_', ' ')}: sample age p99", (r.get("age_vs_sample_time_ms") or {}).get("p99"), "ms"))
+    return rows

@@ -46,6 +46,7 @@ from typing import Any, Awaitable, Callable, Deque, Dict, List, Optional, Tuple
 
 from runtime.bench._common import (
     LagProbe,
+    check,
     free_udp_port,
     machine,
     private_loopback,
@@ -458,3 +459,10 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     logsetup.setup("warning")
     with tempfile.TemporaryDirectory(prefix="scout-bench-latency-") as d:
         return run_loop(measure(Path(d), args), getattr(args, "loop", "auto"))  # type: ignore[arg-type]
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    return [
+        check("last packet -> drive command on the pty, p99", fig.get("latency_p99_ms"), "ms", limit=LATENCY_BUDGET_MS),
+        check("loop stall p99", fig.get("stall_p99_ms"), "ms", limit=STALL_BUDGET_MS),
+    ]

@@ -28,6 +28,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from runtime.bench._common import check
 from runtime.commands.common import nonneg_int, positive_int
 
 NAME = "match"
@@ -167,3 +168,17 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     if not math.isfinite(out["median_ms"]):  # pragma: no cover
         raise RuntimeError("no timing")
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    name = _dataset(Path(fig.get("log", "")))
+    per = f"median per match ({name}, {fig.get('beams')} beams)"
+    csm = fig.get("csm_ms")
+    rows = [check(per, fig.get("median_ms"), "ms", limit=2.0 * csm, budget=f"<= 2 x CSM = {2.0 * csm:.4g} ms")
+            if csm else check(per, fig.get("median_ms"), "ms")]
+    rows.append(check("failed matches", fig.get("failed")))
+    rel = fig.get("chained_relation_error")
+    if rel:
+        rows.append(check("chained relation error, translation", rel.get("trans_abs_m"), "m"))
+        rows.append(check("chained relation error, rotation", rel.get("rot_abs_deg"), "deg"))
+    return rows

@@ -30,6 +30,7 @@ from typing import Any, Dict, List, Optional
 from runtime.aio import wait_for
 from runtime.bench._common import (
     REPO,
+    check,
     free_udp_port,
     machine,
     private_loopback,
@@ -195,3 +196,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                           "slope_mb_per_10min": out[p].get("rss_slope_mb_per_10min_second_half")} for p in profiles}
     out["machine"] = machine()
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = []
+    for prof, s in (fig.get("summary") or {}).items():
+        rows.append(check(f"{prof}: peak RSS", s.get("peak_mb"), "MB", limit=BUDGETS_MB[prof]))
+        rows.append(check(f"{prof}: RSS slope, second half", s.get("slope_mb_per_10min"), "MB/10 min"))
+    return rows

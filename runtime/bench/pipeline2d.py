@@ -40,7 +40,7 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from runtime.bench._common import machine, verdict
+from runtime.bench._common import check, machine, verdict
 from runtime.commands.common import nonneg_int, positive_float, positive_int
 
 NAME = "pipeline-2d"
@@ -264,3 +264,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "passes": [{"cpu_s": round(c, 3), "wall_s": round(w, 3)} for c, w, _ in passes],
         "machine": machine(),
     }
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    return [
+        check("real-time factor (CPU time)", fig.get("rtf_cpu"), "x", limit=RTF_BUDGET, higher_is_better=True),
+        check("real-time factor (wall time)", fig.get("rtf_wall"), "x"),
+        check("CPU per scan, all stages", fig.get("cpu_ms_per_scan_total"), "ms"),
+    ]

@@ -29,6 +29,7 @@ import argparse
 import statistics
 import tempfile
 
+from runtime.bench._common import check
 from runtime.commands.common import positive_int
 from runtime.emulators.arduino import ArduinoEmulator, Firmware
 from runtime.emulators.lakibeam import LakibeamEmulator, RealTime
@@ -298,3 +299,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
     with tempfile.TemporaryDirectory(prefix="scout-bench-safety-") as d:
         return run_loop(measure(Path(d), args.cycles, args.frequency, args.loop))
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    lat = fig.get("last_packet_to_stop_ms") or {}
+    return [
+        check("last packet -> STOP at the Arduino, p99", lat.get("p99"), "ms", limit=fig.get("budget_ms")),
+        check("cycles within the budget", fig.get("within_budget")),
+    ]

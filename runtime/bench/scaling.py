@@ -37,7 +37,7 @@ from typing import Any, Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from runtime.bench._common import machine
+from runtime.bench._common import check, machine
 from runtime.commands.common import positive_float, positive_int
 
 NAME = "scaling"
@@ -264,3 +264,15 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     }
     out["machine"] = machine()
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    g, m, v = fig.get("grid", {}), fig.get("matching", {}), fig.get("verdict", {})
+    return [
+        check("grid update vs map area, exponent", g.get("update_exponent_vs_area"), budget="|b| < 0.1",
+              ok=v.get("update_flat") == "pass"),
+        check("save vs cells, exponent", g.get("save_exponent_vs_cells"), budget="<= 1.15",
+              ok=v.get("save_linear_in_cells") == "pass"),
+        check("matching vs beams, exponent", m.get("match_exponent_vs_beams"), budget="<= 1.2",
+              ok=v.get("matching_linear_in_beams") == "pass"),
+    ]

@@ -51,7 +51,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-from runtime.bench._common import LagProbe, machine, proc_memory, summary_ms
+from runtime.bench._common import LagProbe, check, machine, proc_memory, summary_ms
 from runtime.commands.common import nonneg_float, nonneg_int, positive_float
 
 NAME = "soak"
@@ -256,3 +256,21 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     logsetup.setup("warning")
     with tempfile.TemporaryDirectory(prefix="scout-bench-soak-") as d:
         return run_loop(soak(Path(d), args), getattr(args, "loop", "auto"))  # type: ignore[arg-type]
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    """One row per compared figure: first window -> last window, against first + tolerance."""
+    rows = []
+    for key, r in (fig.get("first_vs_last") or {}).items():
+        if not isinstance(r, dict) or "verdict" not in r:
+            continue
+        if key == "mailboxes":
+            rows.append(check("mailboxes grown", len(r.get("grown", [])), budget="none", ok=r["verdict"] == "pass"))
+        elif r["verdict"] == "n/a":
+            rows.append(check(f"{key}: first -> last window", None, budget="<= first + tolerance"))
+        else:
+            rows.append(check(f"{key}: first -> last window", f"{r.get('first')} -> {r.get('last')}",
+                              budget=f"<= first + {r.get('tolerance')}", ok=r["verdict"] == "pass"))
+    if not rows:
+        rows.append(check("windows compared", fig.get("windows"), budget=">= 2", ok=False))
+    return rows

@@ -36,7 +36,7 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from runtime.bench._common import PopupWorld, machine, rover_sim_settings
+from runtime.bench._common import PopupWorld, check, machine, rover_sim_settings
 from runtime.commands.common import nonneg_float, nonneg_int, positive_float
 
 NAME = "soak-offline"
@@ -185,3 +185,10 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "speed_vs_real_time_cpu": round(seconds / max(cpu, 1e-9), 1),
         "machine": machine(),
     }
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    grown = fig.get("grown_since_mid_run") or {}
+    last = (fig.get("per_window") or [{}])[-1]
+    return [check(f"{k}: mid-run -> end", f"{grown[k][0]} -> {grown[k][1]}" if k in grown else last.get(k),
+                  budget="no growth after mid-run", ok=k not in grown) for k in ("archive", "tiles", "map_box_cells")]
