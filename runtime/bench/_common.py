@@ -23,6 +23,34 @@ PROFILE_DIR = Path(__file__).resolve().parents[1] / "sim" / "profiles"
 REPO = Path(__file__).resolve().parents[2]
 
 
+# -- files of the source tree and the shared data (pip installs neither) ---------------------------------
+
+
+def source_file(rel: str, flag: str) -> Path:
+    """A file of the source tree that ``pip install .`` does not install (``config/handheld.toml``):
+    from the working directory, else from the checkout this module runs from; otherwise
+    FileNotFoundError saying what to pass instead (``flag``)."""
+    for base in dict.fromkeys((Path.cwd(), REPO)):
+        if (base / rel).is_file():
+            return base / rel
+    raise FileNotFoundError(f"{rel} is not in the working directory ({Path.cwd()}) nor in a source checkout; "
+                            f"run from a Scout checkout or pass {flag}")
+
+
+def shared_data(rel: str, flag: str) -> Path:
+    """A file of the shared data set (``carmen/aces.clf.bz2``): under ``$SCOUT_DATA``, else under
+    ``../shared/data`` from the working directory (or from the checkout this module runs from);
+    otherwise FileNotFoundError saying exactly what to pass or set."""
+    env = os.environ.get("SCOUT_DATA")
+    bases = [Path(env)] if env else [Path.cwd().parent / "shared" / "data", REPO.parent / "shared" / "data"]
+    for base in dict.fromkeys(bases):
+        if (base / rel).is_file():
+            return base / rel
+    where = f"$SCOUT_DATA={env}" if env else f"{bases[0]} (../shared/data from the working directory)"
+    raise FileNotFoundError(f"{rel} of the shared data is not in {where}; pass {flag} or set SCOUT_DATA=DIR "
+                            "(the folder holding carmen/)")
+
+
 # -- statistics ----------------------------------------------------------------------------------------
 
 
@@ -490,7 +518,7 @@ def _fmt(v: Any) -> str:
 
 def format_result(env: Dict[str, Any]) -> str:
     """The human table of one benchmark: figure, value, budget, verdict per row, then the verdict."""
-    rows = [(c["figure"], f"{_fmt(c['value'])}{' ' + c['unit'] if c.get('unit') and c['value'] is not None else ''}",
+    rows = [(c["figure"], _fmt(c["value"]) + (f" {c['unit']}" if c.get("unit") and _fmt(c["value"]) != "-" else ""),
              c.get("budget") or "-", c["verdict"]) for c in env.get("checks", [])]
     lines = [f"== {env['bench']}: {env.get('budget', '')}"]
     if rows:

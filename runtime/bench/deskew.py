@@ -27,7 +27,7 @@ from typing import Any, Dict, List
 
 import msgspec
 
-from runtime.bench._common import check
+from runtime.bench._common import check, source_file
 from runtime.commands.common import nonneg_int, positive_float
 
 NAME = "deskew"
@@ -41,7 +41,8 @@ MODES = ("imu", "constant_velocity", "off")
 
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=positive_float, default=40.0, help="length of the walk (s)")
-    p.add_argument("--config", default=str(REPO / "config" / "handheld.toml"), help="profile to take the settings from")
+    p.add_argument("--config", default=None, metavar="PATH",
+                   help="profile to take the settings from (default: config/handheld.toml of the source tree)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="walk/noise seed")
     p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {', '.join(MODES)}")
 
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
     seconds = float(getattr(args, "seconds", 40.0))
     seed = int(getattr(args, "seed", 0))
-    cfg = config_mod.load(getattr(args, "config", str(REPO / "config" / "handheld.toml")))
+    cfg = config_mod.load(getattr(args, "config", None) or source_file("config/handheld.toml", "--config PATH"))
     modes = [m.strip() for m in str(getattr(args, "modes", ",".join(MODES))).split(",") if m.strip()]
     bad = [m for m in modes if m not in MODES]
     if bad:

@@ -28,14 +28,14 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from runtime.bench._common import check
+from runtime.bench._common import check, shared_data
 from runtime.commands.common import nonneg_int, positive_int
 
 NAME = "match"
 BUDGET = "PL-ICP scan-to-scan within 2x of CSM (0.22 ms aces 180 beams, 0.62 ms fr079 360, 0.67 ms mit-csail 361)"
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_LOG = REPO.parent / "shared" / "data" / "carmen" / "aces.clf.bz2"
+#: The default LOG, in the shared data (``$SCOUT_DATA`` or ../shared/data from the working directory).
+DEFAULT_LOG = "carmen/aces.clf.bz2"
 #: CSM's ms/match and relation error on the shared logs (issue 7 and the data README).
 CSM = {
     "aces": {"ms": 0.22, "trans_m": 0.774, "rot_deg": 2.35},
@@ -45,7 +45,7 @@ CSM = {
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", nargs="?", default=None, metavar="LOG", help=f"CARMEN log (default: {DEFAULT_LOG.name} of the shared data)")
+    p.add_argument("log", nargs="?", default=None, metavar="LOG", help=f"CARMEN log (default: {DEFAULT_LOG} under $SCOUT_DATA, else ../shared/data)")
     p.add_argument("--config", metavar="PATH", default=None, help="take [odometry] from this config (default: built-in)")
     p.add_argument("--iterations", type=positive_int, default=None, help="iteration cap (default: [odometry.icp] max_iterations)")
     p.add_argument("--limit", type=nonneg_int, default=0, help="match only the first N pairs (0 = all)")
@@ -70,9 +70,10 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     from runtime.pipeline2d import icp_params
     from runtime.settings.sections import ScoutConfig
 
-    log_path = Path(getattr(args, "log", None) or DEFAULT_LOG)
+    given = getattr(args, "log", None)
+    log_path = Path(given) if given else shared_data(DEFAULT_LOG, "LOG (a CARMEN .clf/.log)")
     if not log_path.is_file():
-        raise FileNotFoundError(f"{log_path}: no such log (give LOG)")
+        raise FileNotFoundError(f"{log_path}: no such log")
     cfg_path = getattr(args, "config", None)
     cfg = config_mod.load(cfg_path) if cfg_path else ScoutConfig()
     s = cfg.odometry

@@ -37,6 +37,7 @@ from runtime.bench._common import (
     proc_memory,
     real_device_tables,
     slope,
+    source_file,
     to_toml,
     verdict,
 )
@@ -60,7 +61,7 @@ def service_config(tmp: Path, ep: Dict[str, Any]) -> str:
     """config/handheld.toml with the twins' endpoints; everything else as shipped."""
     from runtime import config as config_mod
 
-    data = config_mod.tomllib.loads((REPO / "config" / "handheld.toml").read_text())
+    data = config_mod.tomllib.loads(source_file("config/handheld.toml", "a checkout's config/handheld.toml (run from it)").read_text())
     shipped = data.get("devices", {})
     devices = real_device_tables(ep)
     for name, table in devices.items():

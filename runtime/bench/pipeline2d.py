@@ -40,7 +40,7 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from runtime.bench._common import check, machine, verdict
+from runtime.bench._common import check, machine, source_file, verdict
 from runtime.commands.common import nonneg_int, positive_float, positive_int
 
 NAME = "pipeline-2d"
@@ -48,13 +48,13 @@ BUDGET = "handheld 2D pipeline (WT61C 100 Hz + Lakibeam 1440 beams at 10 Hz: dec
 EXPLICIT_ONLY = False
 
 RTF_BUDGET = 25.0
-REPO = Path(__file__).resolve().parents[2]
 HOST0 = 1000.0  # host monotonic time of simulated time 0
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=positive_float, default=60.0, help="length of the generated session (s of the walk; past one 53 s lap the walk goes round again)")
-    p.add_argument("--config", default=str(REPO / "config" / "handheld.toml"), help="profile to take the settings from")
+    p.add_argument("--config", default=None, metavar="PATH",
+                   help="profile to take the settings from (default: config/handheld.toml of the source tree)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="noise seed")
     p.add_argument("--repeat", type=positive_int, default=1, help="timed passes over the session (the median is reported)")
 
@@ -214,7 +214,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     from runtime import config as config_mod
 
     seconds = float(getattr(args, "seconds", 60.0))
-    cfg = config_mod.load(getattr(args, "config", str(REPO / "config" / "handheld.toml")))
+    cfg = config_mod.load(getattr(args, "config", None) or source_file("config/handheld.toml", "--config PATH"))
     t0 = time.perf_counter()
     stream, sc = generate(seconds, int(getattr(args, "seed", 0)))
     gen_s = time.perf_counter() - t0
