@@ -199,8 +199,10 @@ def prepare_config(cfg: ScoutConfig, out: Path, run_dir: Path) -> ScoutConfig:
 
 
 def replay_file(path: Path, cfg: Optional[ScoutConfig], out: Path, realtime: bool = False,
-                loop_kind: str = "auto", log_setup: bool = True, verbose: int = 0) -> Dict[str, Any]:
-    """``scout replay`` for a Scout recording or a pcap; blocking; returns the summary."""
+                loop_kind: str = "auto", log_setup: bool = True, verbose: int = 0,
+                progress: Optional[Callable[[int], None]] = None) -> Dict[str, Any]:
+    """``scout replay`` for a Scout recording or a pcap; blocking; returns the summary.
+    ``progress(records)`` is called every 500 records (the CLI's progress line)."""
     from runtime import log as logsetup
     from runtime import loop as loopmod
     from runtime.pcap import is_capture
@@ -226,7 +228,7 @@ def replay_file(path: Path, cfg: Optional[ScoutConfig], out: Path, realtime: boo
             level = run_cfg.logging.level if verbose else ("warning" if run_cfg.logging.level in ("debug", "info") else run_cfg.logging.level)
             logsetup.setup(level, verbose, run_cfg.logging.timestamps)
         out.mkdir(parents=True, exist_ok=True)
-        summary = loopmod.run(replay_through_app(run_cfg, records, realtime), loop_kind)  # type: ignore[arg-type]
+        summary = loopmod.run(replay_through_app(run_cfg, records, realtime, progress), loop_kind)  # type: ignore[arg-type]
     summary["counters"] = counters
     if report is not None:
         summary["recording"] = {"chunks": report.report.chunks, "records": report.report.records,

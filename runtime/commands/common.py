@@ -14,6 +14,7 @@ import math
 import os
 import re
 import sys
+import time
 from typing import Any, Callable, Dict, Optional
 
 from runtime import config as config_mod
@@ -157,3 +158,83 @@ def call(args: argparse.Namespace, cmd: str, cmd_args: Optional[Dict[str, Any]] 
 def print_json(obj: Any) -> None:
     json.dump(obj, sys.stdout, indent=2, sort_keys=False, allow_nan=False, default=str)
     sys.stdout.write("\n")
+
+
+# -- progress --------------------------------------------------------------------------------------------
+
+
+class Progress:
+    """Progress of a long run on stderr: a bar redrawn at most 10 times a second on a terminal; a
+    plain line every ``period`` s otherwise (a log, CI), so a long replay or demo is not silent until it
+    ends. ``mode`` is ``bar``, ``lines`` or ``off`` (:meth:`for_stream` picks bar or lines).
+
+    The fraction a source reports is its position in the stored file. Under a decompressor that
+    position jumps a whole compressed block at a time (22.8 % -> 47.1 % -> 69.8 % on a .bz2 log) and
+    runs ahead of what was consumed: consumption is between the position before the last jump and
+    the current one. So the shown fraction interpolates within that span by the items consumed since
+    the jump, at the items-per-fraction rate of the spans before; it never goes backwards and never
+    passes the read position. The ETA is the elapsed time scaled by what is left."""
+
+    def __init__(self, mode: str, label: str, period: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.mode = mode
+        self.label = label
+        self.period = period
+        self.clock = clock
+        self._t0 = clock()
+        self._last = -math.inf
+        self._drawn = False
+        self._f_prev = 0.0  # read position at the last jump = where consumption was then
+        self._f_read = 0.0  # current read position
+        self._n_jump = 0
+        self._shown = 0.0
+
+    @classmethod
+    def for_stream(cls, choice: str, label: str, stream: Any = None) -> "Progress":
+        """``choice`` auto / always / never (the ``--progress`` option): auto = bar on a terminal,
+        lines otherwise; always = a bar even when not a terminal."""
+        tty = bool(getattr(stream or sys.stderr, "isatty", lambda: False)())
+        mode = "off" if choice == "never" else "bar" if (choice == "always" or tty) else "lines"
+        return cls(mode, label)
+
+    def fraction(self, read: Optional[float], n: int) -> Optional[float]:
+        """The smoothed fraction for read position ``read`` (0..1, None = unknown) after ``n`` items."""
+        if read is None:
+            return None
+        read = min(max(read, 0.0), 1.0)
+        if read > self._f_read:
+            self._f_prev, self._f_read, self._n_jump = self._f_read, read, n
+        est = self._f_prev
+        if self._f_prev > 0 and self._n_jump > 0:
+            est += (n - self._n_jump) * self._f_prev / self._n_jump
+        self._shown = min(max(est, self._shown), self._f_read)
+        return self._shown
+
+    def update(self, read: Optional[float], n: int, detail: str, force: bool = False) -> None:
+        """Report ``n`` items done at read position ``read``; ``detail`` is the rest of the line."""
+        f = self.fraction(read, n)
+        now = self.clock()
+        if self.mode == "off" or (not force and now - self._last < (0.1 if self.mode == "bar" else self.period)):
+            return
+        self._last = now
+        el = now - self._t0
+        eta = f"ETA {_duration(el * (1.0 - f) / f)}" if f is not None and f >= 0.005 and f < 1.0 else ""
+        if self.mode == "bar":
+            width = 30
+            bar = "" if f is None else "[" + "#" * int(f * width) + "-" * (width - int(f * width)) + f"] {f * 100:5.1f}%  "
+            sys.stderr.write(f"\r{bar}{detail}  {eta}".rstrip() + "   ")
+            self._drawn = True
+        else:
+            pct = "" if f is None else f"{f * 100:.1f}%, "
+            sys.stderr.write(f"{self.label}: {pct}{detail}" + (f", {eta}" if eta else "") + "\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self._drawn:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+            self._drawn = False
+
+
+def _duration(s: float) -> str:
+    s = max(0, int(round(s)))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"

@@ -31,15 +31,19 @@ import numpy as np
 
 from algos import se2
 from runtime import config as config_mod
+from runtime.commands.common import Progress
 from runtime.settings.sections import ScoutConfig
 
 NAME = "replay"
 HELP = "replay a recording (Scout .scoutrec, pcap, CARMEN log) through the pipeline; write trajectory.tum, map, session.json"
 DESCRIPTION = (
     "Replay a recording through the same deskew + scan-matching pipeline the service runs, as fast as "
-    "the CPU allows (or paced by the log's clock with --realtime). INPUT: a CARMEN log (.clf/.log, "
-    "plain, .bz2 or .gz; FLASER, ROBOTLASER1, ODOM, PARAM). Without --config the built-in defaults "
-    "are used. Writes DIR/<name>-<time>/trajectory.tum and session.json and prints that folder."
+    "the CPU allows (or paced by the log's clock with --realtime). INPUT: a Scout recording (scout "
+    "record; replayed through the recorded devices' own codecs with the recorded config unless --config "
+    "is given), a pcap/pcapng of sensor UDP traffic (needs --config for the devices), or a CARMEN log "
+    "(.clf/.log, plain, .bz2 or .gz; FLASER, ROBOTLASER1, ODOM, PARAM; without --config the built-in "
+    "defaults are used). Writes DIR/<name>-<time>/ with trajectory.tum, session.json (and the map "
+    "files when mapping is enabled) and prints that folder."
 )
 
 
@@ -110,6 +114,8 @@ class _CarmenSource:
 
 
 FORMATS: List[InputFormat] = [CarmenFormat()]
+#: Inputs replayed through the live App (runtime.replay_live) rather than an InputFormat.
+LIVE_FORMATS = ("scoutrec", "pcap")
 
 
 def register_format(fmt: InputFormat) -> None:
@@ -143,10 +149,12 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--format",
         default="auto",
-        choices=["auto"] + [f.name for f in FORMATS],
-        help="input format (default: detect from the content)",
+        choices=["auto", *LIVE_FORMATS, *(f.name for f in FORMATS)],
+        help="input format (default: detect from the content): scoutrec = a Scout recording, pcap = a "
+        "pcap/pcapng capture, " + ", ".join(f"{f.name} = {f.description}" for f in FORMATS),
     )
-    p.add_argument("--progress", choices=["auto", "always", "never"], default="auto", help="progress bar (auto: on a terminal)")
+    p.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
+                   help="progress: auto = a bar on a terminal, else a line on stderr every few seconds")
     p.set_defaults(func=main)
 
 
@@ -182,37 +190,11 @@ def _input_name(path: Path) -> str:
     return name or "replay"
 
 
-class _Progress:
-    """A one-line progress bar on stderr, redrawn at most 10 times a second."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self._last = 0.0
-
-    def update(self, fraction: float, scans: int, log_s: float, speed: float, force: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if not force and now - self._last < 0.1:
-            return
-        self._last = now
-        width = 30
-        f = min(max(fraction, 0.0), 1.0)
-        bar = "#" * int(f * width) + "-" * (width - int(f * width))
-        sys.stderr.write(f"\r[{bar}] {f * 100:5.1f}%  {scans} scans  {log_s:8.1f} s of log  x{speed:6.1f}")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def replay(
     source: Iterable[Any],
     cfg: ScoutConfig,
     realtime: bool = False,
-    progress: Optional[_Progress] = None,
+    progress: Optional[Progress] = None,
     hooks: Optional[List[Callable[..., None]]] = None,
 ) -> Dict[str, Any]:
     """Run the pipeline over ``source``; returns the trajectory (``stamps``, ``poses``) and stats."""
@@ -250,16 +232,14 @@ def replay(
             continue
         stamps.append(scan.stamp)
         poses.append(pe.pose)
-        if progress is not None and len(stamps) % 20 == 0:
-            el = time.perf_counter() - t_start
-            span = stamps[-1] - stamps[0]
-            progress.update(frac() if callable(frac) else 0.0, len(stamps), span, span / el if el > 0 else 0.0)
+        if progress is not None and len(stamps) % 5 == 0:
+            progress.update(frac() if callable(frac) else None, len(stamps), _detail(stamps, t_start))
     elapsed = time.perf_counter() - t_start
     st = np.array(stamps, dtype=np.float64)
     P = np.array(poses, dtype=np.float64).reshape(-1, 3)
     duration = float(st[-1] - st[0]) if st.size > 1 else 0.0
     if progress is not None:
-        progress.update(1.0, len(stamps), duration, duration / elapsed if elapsed > 0 else 0.0, force=True)
+        progress.update(1.0, len(stamps), _detail(stamps, t_start), force=True)
         progress.close()
     return {
         "stamps": st,
@@ -269,6 +249,12 @@ def replay(
         "parse_s": parse_s,
         "log_duration_s": duration,
     }
+
+
+def _detail(stamps: List[float], t_start: float) -> str:
+    el = time.perf_counter() - t_start
+    span = stamps[-1] - stamps[0] if stamps else 0.0
+    return f"{len(stamps)} scans, {span:.1f} s of log, x{span / el if el > 0 else 0.0:.1f}"
 
 
 def main(args: argparse.Namespace) -> int:
@@ -292,7 +278,6 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:
         print(f"scout replay: {path}: {e}", file=sys.stderr)
         return 1
-    show = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
     mapper = None
     if cfg.mapping.enabled:
         from runtime.tasks.mapping import OfflineMapper
@@ -306,7 +291,7 @@ def main(args: argparse.Namespace) -> int:
         map_time[0] += time.perf_counter() - t
 
     try:
-        res = replay(source, cfg, realtime=args.realtime, progress=_Progress(show),
+        res = replay(source, cfg, realtime=args.realtime, progress=Progress.for_stream(args.progress, "scout replay"),
                      hooks=[map_hook] if mapper is not None else None)
     except (OSError, EOFError) as e:  # unreadable / truncated compressed stream
         print(f"scout replay: {path}: read error: {e}", file=sys.stderr)
@@ -388,27 +373,32 @@ def _replay_live_input(args: argparse.Namespace, path: Path) -> Optional[int]:
     from runtime.pcap import is_capture
     from runtime.recording import RecordingError, is_recording
 
-    if not (is_recording(path) or is_capture(path)):
-        return None
+    kind = "scoutrec" if is_recording(path) else "pcap" if is_capture(path) else None
+    if args.format not in ("auto", *LIVE_FORMATS):
+        return None  # an InputFormat was named: main() reads it (or says it cannot)
+    if kind is None:
+        if args.format == "auto":
+            return None
+        print(f"scout replay: {path}: not a {args.format} file", file=sys.stderr)
+        return 2
     from runtime.replay_live import replay_file
 
     cfg = config_mod.load(args.config) if args.config else None
+    progress = Progress.for_stream(args.progress, "scout replay")
     try:
         summary = replay_file(path, cfg, Path(args.out), realtime=args.realtime,
-                              loop_kind=os.environ.get("SCOUT_LOOP", "auto"))
+                              loop_kind=os.environ.get("SCOUT_LOOP", "auto"),
+                              progress=lambda n: progress.update(None, n, f"{n} records replayed"))
     except (config_mod.ConfigError, RecordingError, ValueError, OSError) as e:
         msg = e.report() if isinstance(e, config_mod.ConfigError) else str(e)
         print(f"scout replay: {path}: {msg}", file=sys.stderr)
         return 1
+    progress.close()
     m = summary.get("map") or {}
     rec = summary.get("recording") or {}
     if rec and not rec.get("complete", True):
         print(f"scout replay: recording ends early ({rec.get('problem')}); replayed up to there", file=sys.stderr)
-    print(
-        f"scout replay: {summary['records']} records replayed; skipped {summary['skipped'] or 'none'}; "
-        f"{summary.get('counters') or ''}",
-        file=sys.stderr,
-    )
+    print("scout replay: " + summary_line(summary), file=sys.stderr)
     for p in summary.get("problems", []):
         print(f"scout replay: {p}", file=sys.stderr)
     if not m.get("path"):
@@ -416,6 +406,17 @@ def _replay_live_input(args: argparse.Namespace, path: Path) -> Optional[int]:
         return 1
     print(m["path"])
     return 0 if not summary.get("problems") else 1
+
+
+def summary_line(summary: Dict[str, Any]) -> str:
+    """``N records replayed`` and then only the fields that have something to say (records of
+    devices not in the config skipped, the pcap reader's counters)."""
+    parts = [f"{summary.get('records', 0)} records replayed"]
+    if summary.get("skipped"):
+        parts.append("skipped (no such device in the config): " + ", ".join(f"{k} {v}" for k, v in summary["skipped"].items()))
+    if summary.get("counters"):
+        parts.append(", ".join(f"{k} {v}" for k, v in summary["counters"].items()))
+    return "; ".join(parts)
 
 
 def _finite(x: Any) -> Any:
