@@ -173,10 +173,13 @@ class Progress:
     runs ahead of what was consumed: consumption is between the position before the last jump and
     the current one. So the shown fraction interpolates within that span by the items consumed since
     the jump, at the items-per-fraction rate of the spans before; it never goes backwards and never
-    passes the read position. The ETA is the elapsed time scaled by what is left."""
+    passes the read position (``smooth=False`` shows a continuous source's fraction as it is). The
+    ETA is the elapsed time scaled by what is left."""
 
-    def __init__(self, mode: str, label: str, period: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, mode: str, label: str, period: float = 5.0, clock: Callable[[], float] = time.monotonic,
+                 smooth: bool = True) -> None:
         self.mode = mode
+        self.smooth = smooth
         self.label = label
         self.period = period
         self.clock = clock
@@ -189,18 +192,20 @@ class Progress:
         self._shown = 0.0
 
     @classmethod
-    def for_stream(cls, choice: str, label: str, stream: Any = None) -> "Progress":
+    def for_stream(cls, choice: str, label: str, stream: Any = None, smooth: bool = True) -> "Progress":
         """``choice`` auto / always / never (the ``--progress`` option): auto = bar on a terminal,
         lines otherwise; always = a bar even when not a terminal."""
         tty = bool(getattr(stream or sys.stderr, "isatty", lambda: False)())
         mode = "off" if choice == "never" else "bar" if (choice == "always" or tty) else "lines"
-        return cls(mode, label)
+        return cls(mode, label, smooth=smooth)
 
     def fraction(self, read: Optional[float], n: int) -> Optional[float]:
         """The smoothed fraction for read position ``read`` (0..1, None = unknown) after ``n`` items."""
         if read is None:
             return None
         read = min(max(read, 0.0), 1.0)
+        if not self.smooth:
+            return read
         if read > self._f_read:
             self._f_prev, self._f_read, self._n_jump = self._f_read, read, n
         est = self._f_prev

@@ -20,7 +20,9 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-from runtime.commands.common import nonneg_int, positive_float
+import numpy as np
+
+from runtime.commands.common import Progress, nonneg_int, positive_float
 
 NAME = "demo"
 HELP = "run the whole runtime against emulated devices in a simulated world; save a map; print a summary"
@@ -99,8 +101,12 @@ async def _run(cfg: Any, args: argparse.Namespace) -> Dict[str, Any]:
             if "map.start" in app.control.handlers:
                 await app.control.call("map.start", {})
             t_end = app.sim.host_time(duration)
+            progress = Progress.for_stream("auto", "scout demo", smooth=False)
             while time.monotonic() < t_end and not app.stopping.is_set():
                 await asyncio.sleep(0.1)
+                now = app.sim.now()
+                progress.update(now / duration, 0, f"{now:.0f} of {duration:.0f} s simulated")
+            progress.close()
             result["status"] = app.status()
             if "map.stop" in app.control.handlers:
                 res = await app.control.call("map.stop", {})
@@ -163,7 +169,6 @@ def tap_topic(app: Any, topic: str, out: List[Any], name: str = "demo-summary") 
 def _drive_stats(app: Any, drives: List[Any], t0: float, duration: float) -> Dict[str, Any]:
     """What the rover was told and what its motor did: commands, STOPs, time stopped, and for each
     obstacle the time from its appearance to the first slower command and to the first STOP."""
-    import numpy as np
 
     from runtime.devices import arduino as arduino_dev
 
@@ -186,6 +191,12 @@ def _drive_stats(app: Any, drives: List[Any], t0: float, duration: float) -> Dic
         lines = [ln for t, ln in fw.received if t0 <= t <= t_end]
         out["motor_lines_received"] = len(lines)
         out["motor_stop_lines"] = sum(1 for ln in lines if ln.strip() == b"STOP")
+        # The decision publishes on every obstacle state and on its own tick; the motor link writes a
+        # command only when it differs from the last one written and fills each heartbeat period
+        # with HEARTBEAT otherwise, so lines received = commands that changed + heartbeats.
+        out["motor_heartbeat_lines"] = sum(1 for ln in lines if ln.strip() == b"HEARTBEAT")
+        out["motor_command_lines"] = len(lines) - out["motor_heartbeat_lines"]
+        out["heartbeat_period_s"] = getattr(ctx.config, "heartbeat_period", None)
         out["watchdog_stops"] = fw.watchdog_stops
         # time the motor was stopped during the run, from its change log
         stopped = 0.0
@@ -275,7 +286,9 @@ def _score(app: Any, result: Dict[str, Any]) -> Dict[str, Any]:
         gt_path = Path(session) / "ground_truth.tum"
         sc = app.sim
         gt = sc.ground_truth(result["sim_duration_s"])
-        _write_tum(gt_path, [(sc.host_time(t), x, y, yaw) for t, x, y, yaw in gt])
+        world = np.column_stack([[sc.host_time(t) for t in gt[:, 0]], gt[:, 1:4]])
+        _write_tum(Path(session) / "ground_truth_world.tum", world)
+        _write_tum(gt_path, _in_map_frame(world, traj, sc))
         out["ground_truth"] = str(gt_path)
         if traj.exists():
             try:
@@ -298,7 +311,28 @@ def _score(app: Any, result: Dict[str, Any]) -> Dict[str, Any]:
     return out
 
 
-def _write_tum(path: Path, rows: List[Any]) -> None:
+def _in_map_frame(world: Any, traj: Path, sc: Any) -> Any:
+    """The ground truth ``[t, x, y, yaw]`` rows in the map frame: the trajectory's, anchored where
+    the trajectory's first pose is (the odometry starts at the origin; the simulator's world frame
+    is elsewhere), so ``ground_truth.tum`` and ``trajectory.tum`` overlay without an alignment.
+    Without a trajectory the rows stay in the world frame."""
+    from algos import se2
+    from runtime.commands.eval import load_tum
+
+    try:
+        ts, ps = load_tum(str(traj))
+    except (OSError, ValueError):
+        return world
+    if ts.size == 0:
+        return world
+    t0 = float(ts[0])
+    true0 = sc.poses_at(np.array([(t0 - sc.t0) * sc.speed]))[0]
+    world_from_map = se2.compose(true0, se2.inverse(ps[0]))
+    poses = se2.compose(np.broadcast_to(se2.inverse(world_from_map), world[:, 1:4].shape), world[:, 1:4])
+    return np.column_stack([world[:, 0], poses])
+
+
+def _write_tum(path: Path, rows: Any) -> None:
     with open(path, "w") as f:
         for t, x, y, yaw in rows:
             f.write(f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}\n")
@@ -349,9 +383,12 @@ def format_summary(s: Dict[str, Any]) -> str:
         lines.append(f"  accuracy: not scored ({s['accuracy_error']})")
     dr = s.get("drive")
     if dr:
-        lines.append(f"  drive: {dr.get('commands_published')} commands ({dr.get('stop_commands')} STOP), motor got "
-                     f"{dr.get('motor_lines_received')} lines ({dr.get('motor_stop_lines')} STOP), stopped "
-                     f"{dr.get('motor_stopped_s')} s, watchdog stops {dr.get('watchdog_stops')}")
+        lines.append(f"  drive: {dr.get('commands_published')} decisions published ({dr.get('stop_commands')} STOP; one per "
+                     f"obstacle state and decision tick), {dr.get('motor_lines_received')} lines sent to the Arduino: "
+                     f"{dr.get('motor_command_lines')} changed commands ({dr.get('motor_stop_lines')} STOP) + "
+                     f"{dr.get('motor_heartbeat_lines')} heartbeats (the link writes only changes, and HEARTBEAT "
+                     f"every {dr.get('heartbeat_period_s')} s otherwise)")
+        lines.append(f"  motor: stopped {dr.get('motor_stopped_s')} s, watchdog stops {dr.get('watchdog_stops')}")
         pc = dr.get("scan_stamp_to_command_ms")
         if pc:
             lines.append(f"  scan start -> drive command (includes the scan's own duration): p50 {pc['p50']} ms, "
