@@ -50,6 +50,15 @@ def test_handheld_demo_summary(tmp_path: Path) -> None:
     assert 80 <= imu_hz <= 120 and 8 <= lidar_hz <= 12
     assert re.search(r"cpu: [0-9.]+ s = [0-9.]+% of one core; rss [0-9.]+ MB", out)
     assert re.search(r"odom->mapping\s+[0-9.]+ / [0-9.]+", out)
+    # ground_truth.tum is in the trajectory's (map) frame: the two overlay without an alignment
+    import numpy as np
+
+    traj = np.loadtxt(session / "trajectory.tum")
+    gt = np.loadtxt(session / "ground_truth.tum")
+    world = np.loadtxt(session / "ground_truth_world.tum")
+    near = [int(np.argmin(abs(gt[:, 0] - t))) for t in traj[:, 0]]
+    assert np.max(np.hypot(*(gt[near, 1:3] - traj[:, 1:3]).T)) < HANDHELD_ATE_BOUND_M
+    assert world.shape == gt.shape and np.hypot(*(world[near[0], 1:3] - traj[0, 1:3])) > 1.0
 
 
 def test_rover_demo_stops_for_obstacles(tmp_path: Path) -> None:
@@ -71,6 +80,11 @@ def test_rover_demo_stops_for_obstacles(tmp_path: Path) -> None:
     dr = s["drive"]
     assert dr["stop_commands"] > 0 and dr["motor_stop_lines"] > 0
     assert dr["motor_lines_received"] > 10 and dr["watchdog_stops"] == 0
+    # decisions are published every tick; the link sends changes and heartbeats, and says so
+    assert dr["motor_command_lines"] + dr["motor_heartbeat_lines"] == dr["motor_lines_received"]
+    assert dr["motor_heartbeat_lines"] > 0 and dr["commands_published"] > dr["motor_command_lines"]
+    assert re.search(r"drive: \d+ decisions published .*, \d+ lines sent to the Arduino: \d+ changed commands "
+                     r"\(\d+ STOP\) \+ \d+ heartbeats", text), text
     (ob,) = dr["obstacles"]
     assert ob["stopped_after_ms"] is not None and ob["stopped_before_halt"], text
     assert re.search(r"obstacle at [0-9.]+ s: slowed after [0-9.]+ ms, STOP after [0-9.]+ ms \(before the halt\); "

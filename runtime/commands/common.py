@@ -173,8 +173,9 @@ class Progress:
     runs ahead of what was consumed: consumption is between the position before the last jump and
     the current one. So the shown fraction interpolates within that span by the items consumed since
     the jump, at the items-per-fraction rate of the spans before; it never goes backwards and never
-    passes the read position (``smooth=False`` shows a continuous source's fraction as it is). The
-    ETA is the elapsed time scaled by what is left."""
+    passes the read position. Before the first span is consumed there is no rate yet, so no fraction
+    is shown (counts only). ``smooth=False`` shows a continuous source's fraction as it is. The ETA
+    is the elapsed time scaled by what is left."""
 
     def __init__(self, mode: str, label: str, period: float = 5.0, clock: Callable[[], float] = time.monotonic,
                  smooth: bool = True) -> None:
@@ -208,15 +209,16 @@ class Progress:
             return read
         if read > self._f_read:
             self._f_prev, self._f_read, self._n_jump = self._f_read, read, n
-        est = self._f_prev
-        if self._f_prev > 0 and self._n_jump > 0:
-            est += (n - self._n_jump) * self._f_prev / self._n_jump
+        if self._f_prev <= 0 or self._n_jump <= 0:
+            return None
+        est = self._f_prev + (n - self._n_jump) * self._f_prev / self._n_jump
         self._shown = min(max(est, self._shown), self._f_read)
         return self._shown
 
-    def update(self, read: Optional[float], n: int, detail: str, force: bool = False) -> None:
-        """Report ``n`` items done at read position ``read``; ``detail`` is the rest of the line."""
-        f = self.fraction(read, n)
+    def update(self, read: Optional[float], n: int, detail: str, force: bool = False, done: bool = False) -> None:
+        """Report ``n`` items done at read position ``read`` (``done``: all of them, 100 %);
+        ``detail`` is the rest of the line."""
+        f = 1.0 if done else self.fraction(read, n)
         now = self.clock()
         if self.mode == "off" or (not force and now - self._last < (0.1 if self.mode == "bar" else self.period)):
             return

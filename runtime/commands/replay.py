@@ -239,7 +239,7 @@ def replay(
     P = np.array(poses, dtype=np.float64).reshape(-1, 3)
     duration = float(st[-1] - st[0]) if st.size > 1 else 0.0
     if progress is not None:
-        progress.update(1.0, len(stamps), _detail(stamps, t_start), force=True)
+        progress.update(1.0, len(stamps), _detail(stamps, t_start), force=True, done=True)
         progress.close()
     return {
         "stamps": st,
