@@ -3,8 +3,9 @@
 The pipeline is the one the odometry task runs live (:class:`runtime.pipeline2d.Pipeline2D`); only
 the source of scans differs. Input formats are pluggable: each is an :class:`InputFormat` with a
 ``sniff(path)`` test and an ``open(path, cfg)`` that yields :class:`~runtime.carmen.ReplayItem` -like
-items (``scan``, ``odom_pose``). CARMEN logs (``.clf``/``.log``, plain or compressed) are built in;
-Scout captures and pcaps plug in with :func:`register_format` once their readers exist.
+items (``scan``, ``odom_pose``). CARMEN logs (``.clf``/``.log``, plain or compressed) are built in.
+Scout recordings and pcaps do not go through an InputFormat: they replay through the live App
+(:mod:`runtime.replay_live`, the recorded devices' own codecs), chosen by content or ``--format``.
 
 Without ``--config`` the built-in defaults are used (not the service's /etc/scout/scout.toml): those
 defaults are the tuned ones, so ``scout replay LOG --out DIR`` reproduces the published numbers.
