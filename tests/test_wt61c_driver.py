@@ -390,7 +390,7 @@ def test_scout_run_against_emulator_shows_rate_age_counters(run_dir: Path) -> No
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             time.sleep(0.5)
-            r = subprocess.run(SCOUT + ["status", "--config", str(cfg)], cwd=REPO, env=env, capture_output=True, text=True)
+            r = subprocess.run(SCOUT + ["status", "--json", "--config", str(cfg)], cwd=REPO, env=env, capture_output=True, text=True)
             if r.returncode == 0:
                 status = json.loads(r.stdout)
                 dev = status["devices"].get("imu-sim", {})
