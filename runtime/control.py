@@ -24,7 +24,6 @@ import stat
 from pathlib import Path
 from typing import Any, Awaitable, Callable, Dict, Optional
 
-from runtime.paths import expand
 from runtime.settings.core import ControlSettings
 
 log = logging.getLogger("scout.control")
@@ -47,7 +46,7 @@ class ControlServer:
         max_clients: int = _DEFAULTS.max_clients,
         idle_timeout: float = _DEFAULTS.idle_timeout,
     ) -> None:
-        self.path = expand(path)
+        self.path = path
         self.max_request_bytes = max_request_bytes
         self.max_clients = max_clients
         self.idle_timeout = idle_timeout
@@ -232,7 +231,6 @@ class ControlClientError(Exception):
 
 def request(path: str, cmd: str, args: Optional[Dict[str, Any]] = None, timeout: float = 10.0) -> Any:
     """Blocking client used by the CLI: send one request, return ``result`` or raise."""
-    path = expand(path)
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     try:

@@ -6,11 +6,13 @@ import argparse
 import asyncio
 import statistics
 import time
-from typing import Any, Dict
+from typing import Any, Dict, List
 
 import numpy as np
 
 from runtime.bus import Bus
+from runtime.bench._common import check
+from runtime.commands.common import positive_int
 from runtime.messages import ImuSample
 
 NAME = "bus"
@@ -18,8 +20,8 @@ BUDGET = "no budget of its own; reported per message so the 2-D pipeline budget 
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--messages", type=int, default=100_000, help="messages per repetition")
-    p.add_argument("--repeat", type=int, default=5, help="repetitions (the median is reported)")
+    p.add_argument("--messages", type=positive_int, default=100_000, help="messages per repetition")
+    p.add_argument("--repeat", type=positive_int, default=5, help="repetitions (the median is reported)")
 
 
 def _msg(i: int) -> ImuSample:
@@ -97,3 +99,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     out["repeat"] = reps
     out["numpy"] = np.__version__
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    """Figures only: the bus has no budget of its own."""
+    return [check(k.replace("_us_", " ").replace("_", " "), v, "us/msg") for k, v in fig.items() if k.startswith("publish")]

@@ -30,6 +30,8 @@ import numpy as np
 
 from algos.grid import GridParams, OccupancyGrid
 from runtime import mapsave
+from runtime.bench._common import check
+from runtime.commands.common import positive_float, positive_int
 
 NAME = "grid"
 BUDGET = (
@@ -39,10 +41,10 @@ BUDGET = (
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scans", type=int, default=200, help="scans timed per case")
-    p.add_argument("--repeat", type=int, default=3, help="saves timed (median reported)")
-    p.add_argument("--size", type=float, default=200.0, help="side of the big map (m)")
-    p.add_argument("--resolution", type=float, default=0.05, help="cell size (m)")
+    p.add_argument("--scans", type=positive_int, default=200, help="scans timed per case")
+    p.add_argument("--repeat", type=positive_int, default=3, help="saves timed (median reported)")
+    p.add_argument("--size", type=positive_float, default=200.0, help="side of the big map (m)")
+    p.add_argument("--resolution", type=positive_float, default=0.05, help="cell size (m)")
     p.add_argument("--dir", default=None, help="folder for the save test (default: a temp folder)")
 
 
@@ -221,3 +223,14 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "save_stall_p99_under_10_ms": out["save"]["loop_stall_ms_during_save"]["p99"] <= 10.0,
     }
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = [check(f"update per scan, {case}: 200 m map / 20 m map", r.get("big_over_small"), budget="within 1 +- 0.2",
+                  ok=bool(r.get("flat_within_20pct"))) for case, r in fig.get("flatness", {}).items()]
+    save = fig.get("save", {})
+    rows.append(check("save of the big map (median)", save.get("save_s_median"), "s", budget="< 1 s",
+                      ok=bool(save.get("under_1_s"))))
+    rows.append(check("loop stall during the save, p99", (save.get("loop_stall_ms_during_save") or {}).get("p99"), "ms",
+                      limit=10.0))
+    return rows

@@ -22,14 +22,17 @@ import tempfile
 import time
 from typing import Any, Dict, List
 
+from runtime.bench._common import check
+from runtime.commands.common import nonneg_float, positive_float
+
 NAME = "imu"
 BUDGET = "WT61C codec >= 10x its 100 Hz line rate; sample age p99 below two frame periods (20 ms) on an idle loop"
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=5.0, help="duration of each scenario (default 5 s)")
-    p.add_argument("--block-ms", type=float, default=8.0, help="loaded scenario: loop held this long ...")
-    p.add_argument("--period-ms", type=float, default=25.0, help="... every this often")
+    p.add_argument("--seconds", type=positive_float, default=5.0, help="duration of each scenario (default 5 s)")
+    p.add_argument("--block-ms", type=nonneg_float, default=8.0, help="loaded scenario: loop held this long ...")
+    p.add_argument("--period-ms", type=positive_float, default=25.0, help="... every this often")
 
 
 def _pct(xs: List[float], q: float) -> float:
@@ -130,3 +133,16 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         except OSError:
             pass
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = [check("WT61C codec, multiple of its line rate", (fig.get("codec") or {}).get("x_line_rate"), "x",
+                  limit=10.0, higher_is_better=True)]
+    idle = fig.get("idle") or {}
+    rows.append(check("idle loop: sample age p99 (from the reading's time)",
+                      (idle.get("age_vs_sample_time_ms") or {}).get("p99"), "ms", limit=20.0))
+    rows.append(check("idle loop: sample age p99 (from its stamp)", (idle.get("age_vs_stamp_ms") or {}).get("p99"), "ms"))
+    for k, r in fig.items():
+        if k.startswith("loaded_") and isinstance(r, dict):
+            rows.append(check(f"{k.replace('_', ' ')}: sample age p99", (r.get("age_vs_sample_time_ms") or {}).get("p99"), "ms"))
+    return rows

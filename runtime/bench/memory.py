@@ -30,15 +30,18 @@ from typing import Any, Dict, List, Optional
 from runtime.aio import wait_for
 from runtime.bench._common import (
     REPO,
+    check,
     free_udp_port,
     machine,
     private_loopback,
     proc_memory,
     real_device_tables,
     slope,
+    source_file,
     to_toml,
     verdict,
 )
+from runtime.commands.common import positive_float
 
 NAME = "memory"
 BUDGET = "peak RSS of scout run after --seconds (default 600) with a mapping session: handheld <= 150 MB, with the Mid-360 <= 300 MB"
@@ -48,9 +51,9 @@ BUDGETS_MB = {"handheld": 150.0, "mid360": 300.0}
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=600.0, help="run length per profile (default 600 s)")
+    p.add_argument("--seconds", type=positive_float, default=600.0, help="run length per profile (default 600 s)")
     p.add_argument("--profile", choices=("handheld", "mid360", "both"), default="both", help="which profile(s)")
-    p.add_argument("--interval", type=float, default=1.0, help="RSS sampling period (s)")
+    p.add_argument("--interval", type=positive_float, default=1.0, help="RSS sampling period (s)")
     p.add_argument("--no-mapping", action="store_true", help="do not start a mapping session")
 
 
@@ -58,7 +61,7 @@ def service_config(tmp: Path, ep: Dict[str, Any]) -> str:
     """config/handheld.toml with the twins' endpoints; everything else as shipped."""
     from runtime import config as config_mod
 
-    data = config_mod.tomllib.loads((REPO / "config" / "handheld.toml").read_text())
+    data = config_mod.tomllib.loads(source_file("config/handheld.toml", "a checkout's config/handheld.toml (run from it)").read_text())
     shipped = data.get("devices", {})
     devices = real_device_tables(ep)
     for name, table in devices.items():
@@ -194,3 +197,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                           "slope_mb_per_10min": out[p].get("rss_slope_mb_per_10min_second_half")} for p in profiles}
     out["machine"] = machine()
     return out
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    rows = []
+    for prof, s in (fig.get("summary") or {}).items():
+        rows.append(check(f"{prof}: peak RSS", s.get("peak_mb"), "MB", limit=BUDGETS_MB[prof]))
+        rows.append(check(f"{prof}: RSS slope, second half", s.get("slope_mb_per_10min"), "MB/10 min"))
+    return rows

@@ -29,6 +29,8 @@ import argparse
 import statistics
 import tempfile
 
+from runtime.bench._common import check
+from runtime.commands.common import positive_int
 from runtime.emulators.arduino import ArduinoEmulator, Firmware
 from runtime.emulators.lakibeam import LakibeamEmulator, RealTime
 from runtime.sim.world import World
@@ -223,7 +225,7 @@ EXPLICIT_ONLY = True  # runs a service process for a minute: only when asked for
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cycles", type=int, default=40, help="obstacle appearances to time")
+    p.add_argument("--cycles", type=positive_int, default=40, help="obstacle appearances to time")
     p.add_argument("--frequency", type=int, default=10, choices=(10, 20, 25, 30), help="LiDAR scan rate (Hz)")
     p.add_argument("--loop", default="auto", choices=("auto", "uvloop", "asyncio"), help="event loop of the service")
 
@@ -297,3 +299,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
     with tempfile.TemporaryDirectory(prefix="scout-bench-safety-") as d:
         return run_loop(measure(Path(d), args.cycles, args.frequency, args.loop))
+
+
+def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    lat = fig.get("last_packet_to_stop_ms") or {}
+    return [
+        check("last packet -> STOP at the Arduino, p99", lat.get("p99"), "ms", limit=fig.get("budget_ms")),
+        check("cycles within the budget", fig.get("within_budget")),
+    ]

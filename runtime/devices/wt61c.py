@@ -49,10 +49,10 @@ import msgspec
 from drivers import wit_i2c
 from drivers import wt61c as codec
 from drivers.serial_link import SerialLink
+from runtime.commands.common import nonneg_float, positive_int
 from runtime.control import CommandError
 from runtime.devices.base import DeviceContext
 from runtime.messages import ImuSample
-from runtime.paths import expand
 from runtime.settings.base import DeviceConfig, doc
 
 # -- configuration ------------------------------------------------------------------------------
@@ -194,7 +194,7 @@ class SerialImu(_Publisher):
         self.cfg = cfg
         self.decoder = codec.Wt61cDecoder(ctx.name, cfg.frame, cfg.baud)
         self.link = SerialLink(
-            port or expand(cfg.port),
+            port or cfg.port,
             cfg.baud,
             self._on_data,
             on_connect=self._on_connect,
@@ -534,7 +534,7 @@ async def run_emulator(ctx: DeviceContext) -> None:
     cfg: Wt61cEmulatorConfig = ctx.config
     tmpdir = None
     if cfg.port:
-        path = expand(cfg.port)
+        path = cfg.port
     else:
         tmpdir = tempfile.mkdtemp(prefix="scout-wt61c-")
         path = os.path.join(tmpdir, "tty")
@@ -581,10 +581,10 @@ async def run_emulator(ctx: DeviceContext) -> None:
 
 
 def add_decode_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--baud", type=int, default=115200, help="line rate of the capture (for stamping; default 115200)")
+    p.add_argument("--baud", type=positive_int, default=115200, help="line rate of the capture (for stamping; default 115200)")
     p.add_argument(
         "--rate",
-        type=float,
+        type=nonneg_float,
         default=0.0,
         help="stamp the n-th sample n/RATE s (captures without host times); default: from byte offsets at --baud",
     )
