@@ -1,9 +1,15 @@
 """The Scout process: builds devices and tasks from a config, runs them on one loop, stops in order.
 
 ``App`` is what devices and tasks get to reach the rest of the process: ``bus``, ``cfg``, ``control``
-(register socket commands), ``devices`` (their health), ``supervisor``, ``stall`` (loop-stall probe)
-and two hooks for status: ``status_providers[name] = fn`` adds a section to ``scout status``, and
+(register socket commands), ``devices`` (their health), ``supervisor``, ``stall`` (loop-stall probe),
+``clock`` (the one time source of tasks), ``replay`` (no transports: input is fed by the replay), and
+two hooks for status: ``status_providers[name] = fn`` adds a section to ``scout status``, and
 ``summary_providers[name] = fn`` adds a short piece to the one-line summary.
+
+Services tasks offer each other are declared fields here, typed by the Protocols of
+:mod:`runtime.services` (or the class): ``mapping`` (set by the mapping task), ``imu_relay`` (set by
+the imu task), ``sim`` (the simulated scenario of the emulators). Each is None until its provider sets
+it; nothing else is attached to an App.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import logging
 import signal
 import threading
 import time
-from typing import Any, Callable, Dict, List, Optional, Set, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, Set, Tuple
 
 from runtime import registry
 from runtime.bus import Bus
@@ -22,8 +28,12 @@ from runtime.devices.base import DeviceContext
 from runtime.health import health_loop, snapshot, summary_line
 from runtime.loop import StallProbe, loop_name
 from runtime.sdnotify import Notifier, watchdog_interval
+from runtime.services import ImuRelay, MappingService
 from runtime.settings.sections import ScoutConfig
 from runtime.supervisor import ORDER_DEVICE, ORDER_SERVICE, Supervisor, TaskSpec, TaskState
+
+if TYPE_CHECKING:  # pragma: no cover - annotation only: the simulator is not needed to run a robot
+    from runtime.sim.scenario import Scenario
 
 log = logging.getLogger("scout.app")
 
@@ -33,10 +43,12 @@ class App:
         self.cfg = cfg
         #: In replay mode devices get a context (health, publish) but no transport: recorded bytes are
         #: pushed through their ``feeder(ctx)`` by :mod:`runtime.replay_live` instead.
-        self.replay = replay
-        #: The clock tasks use for input deadlines (e.g. odometry's wait for the IMU): host monotonic
-        #: live; in replay the receive time of the last replayed record, so a deadline passes at the
-        #: same point of the input as it did live.
+        self.replay: bool = replay
+        #: The one clock of every task (input deadlines, session times, ages, autosave): host
+        #: monotonic live; in replay the receive time of the last replayed record (set by
+        #: :mod:`runtime.replay_live`), so tasks behave at the same point of the input as they did
+        #: live. Wall-clock dates appear only in human-facing names (session folders, dates in
+        #: session.json); process supervision (health, watchdog, restarts) keeps host time.
         self.clock: Callable[[], float] = time.monotonic
         self.bus = Bus(default_depth=cfg.bus.sensor_depth)
         rt = cfg.runtime
@@ -59,7 +71,11 @@ class App:
         self.started = time.monotonic()
         self.loop_name = "?"
         #: The simulated world/motion shared by emulator devices (runtime.sim.scenario.scenario_for).
-        self.sim: Any = None
+        self.sim: Optional["Scenario"] = None
+        #: The mapping session (runtime.tasks.mapping), when the config builds it.
+        self.mapping: Optional[MappingService] = None
+        #: The imu task's republishing state, for the odometry task's deterministic IMU wait.
+        self.imu_relay: Optional[ImuRelay] = None
         self._built = False
         self.control.register("status", self._cmd_status)
         self.control.register("shutdown", self._cmd_shutdown)

@@ -12,13 +12,25 @@ import asyncio
 import logging
 import os
 import resource
+import sys
 import time
-from typing import TYPE_CHECKING, Any, Dict, List
+from typing import TYPE_CHECKING, Any, Dict, List, Optional
+
+from runtime import __version__
+from runtime.wire import to_builtins
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
 
 log = logging.getLogger("scout.health")
+
+
+#: ``ru_maxrss`` unit: KiB on Linux and the BSDs, bytes on macOS (getrusage(2) of each).
+_MAXRSS_UNIT = 1 if sys.platform == "darwin" else 1024
+
+
+def _maxrss_bytes() -> int:
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * _MAXRSS_UNIT
 
 
 def rss_bytes() -> int:
@@ -27,11 +39,17 @@ def rss_bytes() -> int:
         with open("/proc/self/statm", "rb") as f:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        return _maxrss_bytes()
 
 
-def peak_rss_bytes() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+def peak_rss_bytes(current: Optional[int] = None) -> int:
+    """Peak resident set size, never below ``current`` (the RSS now; read here when not given).
+
+    Why the max: the kernel's high-water mark (``ru_maxrss``) is updated at its own moments and
+    counts pages differently from /proc's current RSS, so read a moment apart the "peak" could be
+    below the current value (issue 14 saw status report rss_mb above peak_rss_mb)."""
+    now = rss_bytes() if current is None else current
+    return max(_maxrss_bytes(), now)
 
 
 def unhealthy_reasons(app: "App") -> List[str]:
@@ -68,10 +86,8 @@ def summary_line(app: "App") -> str:
 
 def snapshot(app: "App") -> Dict[str, Any]:
     """The full status document returned by ``scout status``."""
-    from runtime import __version__
-    from runtime.wire import to_builtins
-
     now = time.monotonic()
+    rss = rss_bytes()
     out: Dict[str, Any] = {
         "version": __version__,
         "profile": app.cfg.profile,
@@ -84,8 +100,8 @@ def snapshot(app: "App") -> Dict[str, Any]:
         "healthy": not unhealthy_reasons(app),
         "unhealthy": unhealthy_reasons(app),
         "loop_stall_ms": app.stall.lags.summary(1e3),
-        "rss_mb": round(rss_bytes() / 2**20, 1),
-        "peak_rss_mb": round(peak_rss_bytes() / 2**20, 1),
+        "rss_mb": round(rss / 2**20, 1),
+        "peak_rss_mb": round(peak_rss_bytes(rss) / 2**20, 1),
         "devices": {n: to_builtins(c.health.snapshot(now)) for n, c in app.devices.items()},
         "tasks": app.supervisor.snapshot(),
         "bus": app.bus.stats(),

@@ -120,6 +120,33 @@ class Odometry(Message, frozen=True, gc=False, kw_only=True, tag=True):
         return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
 
 
+class RegisteredScan(Message, frozen=True, gc=False, kw_only=True, tag=True):
+    """One scan placed by the 2D odometry: the deskewed scan and the pose it was matched at, together.
+
+    Why one message: the mapper needs both, for the same scan. Published as two messages, they had to
+    be joined again by timestamp (a queue, a wait timeout, interpolation) and the join could miss;
+    the offline mapper (``scout replay`` of a log) gets this same message from the pipeline's hook,
+    so live and offline mapping consume identical input the same way.
+
+    ``scan`` is the deskewed scan in base_link on its fixed angular grid, every beam at ``stamp``
+    (time offsets 0; unchanged when nothing was corrected). ``pose`` is base_link's ``(x, y, yaw)`` in
+    ``frame_id`` (``odom``) at ``stamp``; ``twist`` the body-frame ``(vx, vy, wz)`` in m/s and rad/s;
+    ``covariance`` the 3×3 float64 covariance of ``(x, y, yaw)``. ``degenerate`` names the directions
+    in which the matcher fell back to its prior; ``keyframe`` is True when the scan became one;
+    ``matched`` is False when the match failed and the pose is the prior's. ``stamp``/``recv`` are the
+    scan's. ``gc=False`` holds: the nested scan is itself frozen and holds only arrays and tuples.
+    """
+
+    scan: LaserScan
+    frame_id: str = "odom"
+    pose: Vec3 = (0.0, 0.0, 0.0)
+    twist: Vec3 = (0.0, 0.0, 0.0)
+    covariance: np.ndarray = msgspec.field(default_factory=lambda: np.eye(3))
+    degenerate: Tuple[str, ...] = ()
+    keyframe: bool = False
+    matched: bool = True
+
+
 class ObstacleCluster(msgspec.Struct, frozen=True, gc=False, array_like=True):
     """One cluster of returns in base_link: centroid (m), point count, radius (m), angular span (rad),
     and the distance from the rover's footprint edge (m, 0 when inside the footprint)."""
@@ -192,6 +219,7 @@ ALL_MESSAGES = (
     LaserScan,
     PointCloud,
     Odometry,
+    RegisteredScan,
     ObstacleState,
     DriveCommand,
     MappingEvent,

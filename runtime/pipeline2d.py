@@ -1,14 +1,15 @@
 """The 2D pipeline shared by the live odometry task and ``scout replay``: scan (+ odometry, + IMU) ->
-deskew -> PL-ICP against the keyframe map -> pose, Odometry message, deskewed scan.
+deskew -> PL-ICP against the keyframe map -> pose and deskewed scan, as one :class:`RegisteredScan`.
 
 Why one class for both: the replay must measure exactly what runs on the robot, so the task and the
 replay feed the same :class:`Pipeline2D`; only where the scans come from differs (bus vs log file).
 
-Extension point for mapping: ``pipeline.on_pose.append(fn)`` registers ``fn(scan, estimate)``, called
-after every scan with the deskewed scan (a :class:`LaserScan` on its fixed angular grid, all beams at
-the scan's stamp) and the :class:`PoseEstimate` (pose in the odom frame, keyframe flag, covariance).
-An occupancy-grid builder attaches there offline exactly as it subscribes to ``scan.deskewed`` and
-``odom`` live. Hook time is measured as its own stage.
+Extension point for mapping: ``pipeline.on_registered.append(fn)`` registers ``fn(reg)``, called after
+every scan with its :class:`runtime.messages.RegisteredScan` (the deskewed scan on its fixed angular
+grid, all beams at the scan's stamp, with the pose in the odom frame, twist, covariance and keyframe
+flag). The live odometry task publishes that same message (:meth:`Pipeline2D.last_registered`) on
+``[odometry] publish_topic``, so an occupancy-grid builder gets identical input offline and live.
+Hook time is measured as its own stage.
 
 Per-stage timings (``prepare``: ranges to points, ``deskew``, ``match``: odometry step, ``hooks``)
 are kept in fixed-size windows for status and session.json.
@@ -28,14 +29,10 @@ from algos import se2
 from algos.deskew import deskew, deskew_constant_velocity, gyro_covers, yaw_from_gyro
 from algos.icp import IcpParams
 from algos.odometry import LaserOdometry, OdometryEstimate, OdometryParams
-from runtime.messages import LaserScan, Odometry
+from runtime.messages import LaserScan, RegisteredScan
 from runtime.settings.deskew import DeskewSettings
 from runtime.settings.odometry import OdometrySettings
 from runtime.stats import Window
-
-#: Variance reported for the unobservable z / roll / pitch of 2D odometry.
-_UNOBSERVED_VAR = 1e6
-
 
 def icp_params(s: OdometrySettings) -> IcpParams:
     """The matcher parameters of an ``[odometry]`` section."""
@@ -214,7 +211,7 @@ class Pipeline2D:
         self.deskew_cfg = deskew_cfg if deskew_cfg is not None else DeskewSettings()
         self.odometry = LaserOdometry(odometry_params(odometry))
         self.gyro = GyroBuffer(self.deskew_cfg.imu_buffer)
-        self.on_pose: List[Callable[[LaserScan, PoseEstimate], None]] = []
+        self.on_registered: List[Callable[[RegisteredScan], None]] = []
         self.timings: Dict[str, Window] = {k: Window(4096) for k in self.STAGES}
         self.totals: Dict[str, float] = {k: 0.0 for k in self.STAGES}
         self.counters: Dict[str, int] = {"scans": 0, "out_of_order": 0, "empty": 0, "deskew_imu": 0, "deskew_cv": 0}
@@ -222,6 +219,7 @@ class Pipeline2D:
         self._last_stamp: Optional[float] = None
         self._desk_src: Optional[Tuple[LaserScan, np.ndarray, str]] = None
         self._desk: Optional[LaserScan] = None
+        self._reg: Optional[RegisteredScan] = None
         #: (match time, pose) of recent scans, for the deskew velocity (see :meth:`deskew_velocity`)
         self._hist: Deque[Tuple[float, np.ndarray]] = deque()
 
@@ -282,12 +280,13 @@ class Pipeline2D:
         pe = self._estimate(est, how)
         self.last = pe
         self._desk_src = (scan, pts, how)
-        self._desk: Optional[LaserScan] = None
-        if self.on_pose:
-            desk = self.last_deskewed()
-            assert desk is not None
-            for fn in self.on_pose:
-                fn(desk, pe)
+        self._desk = None
+        self._reg = None
+        if self.on_registered:
+            reg = self.last_registered()
+            assert reg is not None
+            for fn in self.on_registered:
+                fn(reg)
             self._time("hooks", t0)
         return pe
 
@@ -345,12 +344,21 @@ class Pipeline2D:
         return m
 
     def last_deskewed(self) -> Optional[LaserScan]:
-        """The last processed scan as published on ``scan.deskewed``: re-binned onto its grid when
-        it was corrected (beams outside [min_range, max_range] then read +inf), else unchanged."""
+        """The last processed scan as the mapper gets it: re-binned onto its grid when it was
+        corrected (beams outside [min_range, max_range] then read +inf), else unchanged."""
         if self._desk is None and self._desk_src is not None:
             scan, pts, how = self._desk_src
             self._desk = rebin_scan(scan, pts) if how != "none" else scan
         return self._desk
+
+    def last_registered(self) -> Optional[RegisteredScan]:
+        """The last processed scan with its estimate, as one message (built once per scan, on first
+        use: the hooks and the odometry task's publication share it)."""
+        if self._reg is None and self.last is not None:
+            desk = self.last_deskewed()
+            assert desk is not None
+            self._reg = self.registered_message(self.last, desk)
+        return self._reg
 
     # -- pieces ------------------------------------------------------------------------------------
     def _deskew(self, scan: LaserScan, pts: np.ndarray, mid: float = 0.0) -> Tuple[np.ndarray, str]:
@@ -410,27 +418,19 @@ class Pipeline2D:
 
     # -- outputs -----------------------------------------------------------------------------------
     @staticmethod
-    def odometry_message(pe: PoseEstimate, recv: float, frame_id: str = "odom", child: str = "base_link") -> Odometry:
-        """The Odometry message of an estimate (6×6 covariance, z/roll/pitch unobserved)."""
-        x, y, th = (float(v) for v in pe.pose)
-        cov = np.diag([0.0, 0.0, _UNOBSERVED_VAR, _UNOBSERVED_VAR, _UNOBSERVED_VAR, 0.0])
-        c3 = np.asarray(pe.covariance, dtype=np.float64)
-        idx = [0, 1, 5]
-        for a in range(3):
-            for b in range(3):
-                cov[idx[a], idx[b]] = c3[a, b]
-        return Odometry(
-            stamp=pe.stamp,
-            recv=recv,
+    def registered_message(pe: PoseEstimate, desk: LaserScan, frame_id: str = "odom") -> RegisteredScan:
+        """The :class:`RegisteredScan` of an estimate and its deskewed scan (the scan's stamp/recv)."""
+        return RegisteredScan(
+            stamp=desk.stamp,
+            recv=desk.recv,
+            scan=desk,
             frame_id=frame_id,
-            child_frame_id=child,
-            position=(x, y, 0.0),
-            orientation=se2.yaw_to_quat(th),
-            linear_velocity=(float(pe.twist[0]), float(pe.twist[1]), 0.0),
-            angular_velocity=(0.0, 0.0, float(pe.twist[2])),
-            covariance=cov,
+            pose=(float(pe.pose[0]), float(pe.pose[1]), float(pe.pose[2])),
+            twist=(float(pe.twist[0]), float(pe.twist[1]), float(pe.twist[2])),
+            covariance=np.array(pe.covariance, dtype=np.float64).reshape(3, 3),
             degenerate=tuple(pe.degenerate),
-            keyframe=pe.keyframe,
+            keyframe=bool(pe.keyframe),
+            matched=bool(pe.matched),
         )
 
     def timing_summary(self) -> Dict[str, Dict[str, float]]:

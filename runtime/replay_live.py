@@ -17,8 +17,8 @@ transport applies); the rest are counted as unmatched.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -27,8 +27,14 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 import msgspec
 
 from runtime import config as config_mod
+from runtime import log as logsetup
+from runtime import loop as loopmod
 from runtime import registry
+from runtime.app import App
+from runtime.pcap import is_capture, read_udp
+from runtime.recording import is_recording, open_recording
 from runtime.settings.sections import ScoutConfig
+from runtime.tasks.odometry import UPSTREAM_GRACE
 
 log = logging.getLogger("scout.replay")
 
@@ -44,7 +50,7 @@ def config_from_recording(header: Dict[str, Any]) -> ScoutConfig:
     return config_mod.parse(config_mod.tomllib.loads(text), source="recording header")
 
 
-def _feeder_for(app: Any, name: str) -> Optional[Callable[[bytes, float, str], None]]:
+def _feeder_for(app: App, name: str) -> Optional[Callable[[bytes, float, str], None]]:
     ctx = app.devices.get(name)
     if ctx is None:
         return None
@@ -56,8 +62,6 @@ def _feeder_for(app: Any, name: str) -> Optional[Callable[[bytes, float, str], N
 
 
 def recording_records(path: Path) -> Tuple[Iterator[Record], Any]:
-    from runtime.recording import open_recording
-
     rec = open_recording(path)
 
     def it() -> Iterator[Record]:
@@ -69,8 +73,6 @@ def recording_records(path: Path) -> Tuple[Iterator[Record], Any]:
 
 def pcap_records(path: Path, cfg: ScoutConfig, counters: Dict[str, int]) -> Iterator[Record]:
     """Datagrams of a capture, each given to the UDP device it was addressed to."""
-    from runtime.pcap import read_udp
-
     routes: List[Tuple[int, str, str]] = []
     for name, d in cfg.enabled_devices().items():
         ports = [getattr(d, k) for k in ("port", "imu_port", "cmd_port", "push_port") if isinstance(getattr(d, k, None), int)]
@@ -86,14 +88,14 @@ def pcap_records(path: Path, cfg: ScoutConfig, counters: Dict[str, int]) -> Iter
             counters["unmatched_datagrams"] = counters.get("unmatched_datagrams", 0) + 1
 
 
-def _caught_up(app: Any) -> bool:
+def _caught_up(app: App) -> bool:
     waiting = app.waiting_on_input
     if any(len(s) for t in app.bus.topics().values() for s in t.subscribers if (t.name, s.name) not in waiting):
         return False
     return all(check() for check in app.idle_checks)
 
 
-async def _settle(app: Any, timeout: float = 0.6) -> None:
+async def _settle(app: App, timeout: float = 0.6) -> None:
     """Yield until every mailbox on the bus is empty and every task with an internal queue (mapping's
     worker, for one) reports it has caught up, so a fast replay never makes a task drop input."""
     for _ in range(20):
@@ -107,20 +109,77 @@ async def _settle(app: Any, timeout: float = 0.6) -> None:
             return
 
 
+class ReplayClock:
+    """``app.clock`` of a replay: the receive time of the last record fed (the first record's before
+    any is fed), so every task sees the recording's time as the live service saw the host clock.
+
+    :meth:`end_of_input` moves it on by ``margin`` past the last record, as time goes on live after
+    the last input: every input deadline (odometry's wait for the IMU: at most ``[deskew]
+    max_imu_gap`` + its grace after a scan's receive time) has passed then, so nothing waits for
+    input that will not come, and the session still ends at a time that belongs to the recording.
+    """
+
+    def __init__(self, start: float, margin: float) -> None:
+        self.now = start
+        self.margin = margin
+
+    def __call__(self) -> float:
+        return self.now
+
+    def advance(self, recv: float) -> None:
+        self.now = max(self.now, recv)
+
+    def end_of_input(self) -> None:
+        self.now += self.margin
+
+
+def _input_margin(cfg: ScoutConfig) -> float:
+    """How far past the last record the replay clock moves at the end of the input (see ReplayClock)."""
+    return cfg.deskew.max_imu_gap + UPSTREAM_GRACE + 1e-3
+
+
+async def _feed(app: App, records: Iterator[Record], clock: ReplayClock, feeders: Dict[str, Any],
+                summary: Dict[str, Any], realtime: bool, progress: Optional[Callable[[int], None]]) -> None:
+    """Every record through its device's feeder, in order, the clock at its receive time."""
+    first_rec: Optional[float] = None
+    t0 = time.monotonic()  # host time: only for --realtime pacing
+    for name, data, recv, source in records:
+        feed = feeders.get(name)
+        if feed is None:
+            summary["skipped"][name] = summary["skipped"].get(name, 0) + 1
+            continue
+        if realtime:
+            if first_rec is None:
+                first_rec = recv
+            delay = (recv - first_rec) - (time.monotonic() - t0)
+            if delay > 0:
+                await asyncio.sleep(delay)
+        clock.advance(recv)
+        feed(data, recv, source)
+        summary["records"] += 1
+        if progress is not None and summary["records"] % 500 == 0:
+            progress(summary["records"])
+        await _settle(app)
+
+
 async def replay_through_app(
     cfg: ScoutConfig,
     records: Iterator[Record],
     realtime: bool = False,
     progress: Optional[Callable[[int], None]] = None,
     map_session: bool = True,
-    on_app: Optional[Callable[[Any], None]] = None,
+    on_app: Optional[Callable[[App], None]] = None,
 ) -> Dict[str, Any]:
     """Run ``records`` through an App built from ``cfg`` in replay mode; returns a summary dict
     with the saved session folder (``map.path``), counters and the final status. ``on_app(app)`` is
     called before the App starts (tests subscribe to topics there)."""
-    from runtime.app import App
-
     app = App(cfg, replay=True)
+    records = iter(records)
+    head = next(records, None)
+    clock = ReplayClock(head[2] if head is not None else time.monotonic(), _input_margin(cfg))
+    if head is not None:
+        records = itertools.chain([head], records)
+    app.clock = clock  # set before any task starts: tasks know only the recording's time
     if on_app is not None:
         on_app(app)
     summary: Dict[str, Any] = {"records": 0, "skipped": {}, "map": None}
@@ -136,37 +195,16 @@ async def replay_through_app(
                     ctx.health.connected("replay")
             if map_session and "map.start" in app.control.handlers:
                 await app.control.call("map.start", {})
-            first_rec: Optional[float] = None
-            t0 = time.monotonic()
-            vclock = [-math.inf]
-            app.clock = lambda: vclock[0]  # input deadlines run on the recording's receive times
-            for name, data, recv, source in records:
-                feed = feeders.get(name)
-                if feed is None:
-                    summary["skipped"][name] = summary["skipped"].get(name, 0) + 1
-                    continue
-                if realtime:
-                    if first_rec is None:
-                        first_rec = recv
-                    delay = (recv - first_rec) - (time.monotonic() - t0)
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                vclock[0] = max(vclock[0], recv)
-                feed(data, recv, source)
-                summary["records"] += 1
-                if progress is not None and summary["records"] % 500 == 0:
-                    progress(summary["records"])
-                await _settle(app)
+            await _feed(app, records, clock, feeders, summary, realtime, progress)
             for f in feeders.values():  # end of input: assemblers holding a partial frame emit it
                 flush = getattr(f, "flush", None)
                 if callable(flush):
                     flush()
             await _settle(app, 10.0)
-            vclock[0] = math.inf  # no more input: every wait for it ends now
+            clock.end_of_input()  # no more input: every wait for it ends now
             await _settle(app, 10.0)
-            await asyncio.sleep(0.6)  # let the mapper pair the last scans with their odometry
             summary["status"] = app.status()
-            session = getattr(app, "mapping", None)
+            session = app.mapping
             if map_session and session is not None and not session.running:
                 # stopped already (SIGINT/SIGTERM during the replay saves the session on the way out)
                 summary["map"] = dict(session.status(), path=session.last_save.get("path", ""))
@@ -201,11 +239,6 @@ def prepare_config(cfg: ScoutConfig, out: Path, run_dir: Path) -> ScoutConfig:
 def replay_file(path: Path, cfg: Optional[ScoutConfig], out: Path, realtime: bool = False,
                 loop_kind: str = "auto", log_setup: bool = True, verbose: int = 0) -> Dict[str, Any]:
     """``scout replay`` for a Scout recording or a pcap; blocking; returns the summary."""
-    from runtime import log as logsetup
-    from runtime import loop as loopmod
-    from runtime.pcap import is_capture
-    from runtime.recording import is_recording
-
     counters: Dict[str, int] = {}
     with tempfile.TemporaryDirectory(prefix="scout-replay-") as tmp:
         if is_recording(path):

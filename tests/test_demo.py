@@ -49,7 +49,7 @@ def test_handheld_demo_summary(tmp_path: Path) -> None:
     lidar_hz = float(_field(out, r"^\s+lidar\s+connected\s+([0-9.]+) Hz"))
     assert 80 <= imu_hz <= 120 and 8 <= lidar_hz <= 12
     assert re.search(r"cpu: [0-9.]+ s = [0-9.]+% of one core; rss [0-9.]+ MB", out)
-    assert re.search(r"odom->mapping\s+[0-9.]+ / [0-9.]+", out)
+    assert re.search(r"scan.registered->mapping\s+[0-9.]+ / [0-9.]+", out)
 
 
 def test_rover_demo_stops_for_obstacles(tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from algos.grid import GridParams, OccupancyGrid, window_side
 from runtime.app import App
 from tests.conftest import run_async
-from tests.test_mapping_session import make_cfg, make_odom, make_scan, settle, walk, with_app
+from tests.test_mapping_session import make_cfg, make_registered, settle, walk, with_app
 
 ANG = np.linspace(-0.75 * math.pi, 0.75 * math.pi, 541)
 
@@ -67,11 +67,8 @@ def test_the_session_does_not_map_a_wild_pose_and_counts_it(tmp_path):
         await app.control.call("map.start", {})
         await walk(app, 10)
         await settle(app)
-        t = time.monotonic()
         wild = (900.0, -700.0, 0.3)
-        app.bus.publish("scan.deskewed", make_scan(t, wild))
-        await asyncio.sleep(0.005)
-        app.bus.publish("odom", make_odom(t, wild))
+        app.bus.publish("scan.registered", make_registered(app.clock(), wild))
         await asyncio.sleep(0.05)
         await settle(app)
         st = await app.control.call("map.status", {})
@@ -95,7 +92,7 @@ def test_a_busy_map_worker_holds_at_most_queue_depth_scans(tmp_path):
         try:
             await walk(app, 40, dt=0.01)
             await asyncio.sleep(0.2)
-            held = (len(m._jobs), len(m.pending))
+            held = (len(m._jobs), len(m.backlog))
         finally:
             gate.set()
         await settle(app)

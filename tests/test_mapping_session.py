@@ -1,5 +1,5 @@
-"""The mapping session task: state machine, pairing, autosave, failures, events, status — in-process
-with synthetic scans and odometry on the bus."""
+"""The mapping session task: state machine, autosave, failures, events, status, its clock — in-process
+with synthetic registered scans (scan + pose in one message) on the bus."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ import pytest
 from runtime import config, mapfiles
 from runtime.app import App
 from runtime.control import CommandError
-from runtime.messages import LaserScan, MappingEvent, Odometry
-from runtime.tasks.mapping import PosePairer, Trajectory
+from runtime.messages import LaserScan, MappingEvent, RegisteredScan
+from runtime.tasks.mapping.builder import Trajectory
 from tests.conftest import run_async
 from tests.test_mapfiles_format import nav2_load
 
@@ -47,16 +47,16 @@ def make_scan(t: float, pose, device: str = "lidar") -> LaserScan:
                      range_min=0.05, range_max=30.0, ranges=r, intensities=z, time_offsets=z, scan_time=0.1)
 
 
-def make_odom(t: float, pose, wz: float = 0.0) -> Odometry:
-    h = pose[2] / 2
-    return Odometry(stamp=t, recv=t, position=(pose[0], pose[1], 0.0), orientation=(0.0, 0.0, math.sin(h), math.cos(h)),
-                    angular_velocity=(0.0, 0.0, wz))
+def make_registered(t: float, pose, wz: float = 0.0) -> RegisteredScan:
+    """A scan of the room from ``pose`` with that pose, as the odometry task publishes it."""
+    return RegisteredScan(stamp=t, recv=t, scan=make_scan(t, pose), pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+                          twist=(0.0, 0.0, wz), covariance=np.eye(3) * 1e-4)
 
 
 def make_cfg(tmp_path: Path, **mapping) -> Any:
-    """The mapping session alone: these tests script both the scans and the odometry, so the odometry
-    task (on by default) is off; it would match the raw ``scan`` topic and publish its own deskewed
-    scans and poses on the topics the session reads."""
+    """The mapping session alone: these tests script the registered scans, so the odometry task (on
+    by default) is off; it would match the raw ``scan`` topic and publish its own on the topic the
+    session reads."""
     m = {"maps_dir": str(tmp_path / "maps"), "autosave_interval": 0.0}
     m.update(mapping)
     return config.parse({"control": {"socket": str(tmp_path / "ctl.sock")}, "mapping": m,
@@ -88,24 +88,24 @@ async def with_app(cfg: Any, script) -> Any:
     return out.get("result"), rc
 
 
-async def walk(app: App, n: int = 30, dt: float = 0.02, topic: str = "scan.deskewed", odom: bool = True,
-               odom_delay: float = 0.005, wz: float = 0.0, start: float = 0.0) -> None:
-    """Publish n scans along a path inside the room, each followed by its odometry."""
+def walk_pose(k: float):
+    return (-2.0 + 0.1 * k, 0.5 * math.sin(0.1 * k), 0.05 * k)
+
+
+async def walk(app: App, n: int = 30, dt: float = 0.02, wz: float = 0.0, start: float = 0.0) -> None:
+    """Publish n registered scans along a path inside the room."""
     for k in range(n):
-        t = time.monotonic()
-        pose = (-2.0 + 0.1 * (k + start), 0.5 * math.sin(0.1 * (k + start)), 0.05 * (k + start))
-        app.bus.publish(topic, make_scan(t, pose))
-        await asyncio.sleep(odom_delay)
-        if odom:
-            app.bus.publish("odom", make_odom(t, pose, wz))
+        app.bus.publish("scan.registered", make_registered(app.clock(), walk_pose(k + start), wz))
         await asyncio.sleep(dt)
 
 
 async def settle(app: App, timeout: float = 3.0) -> None:
-    """Wait until the mapping task has nothing pending."""
+    """Wait until the mapping task has consumed every published scan and its worker is done."""
     m = app.mapping
+    assert m is not None
+    sub = next(s for s in app.bus.topic("scan.registered").subscribers if s.name == "mapping")
     deadline = time.monotonic() + timeout
-    while (m.pending or m._jobs) and time.monotonic() < deadline:
+    while (len(sub) or not m.idle()) and time.monotonic() < deadline:
         await asyncio.sleep(0.01)
 
 
@@ -319,41 +319,6 @@ def test_save_failure_keeps_the_previous_files_and_is_reported(tmp_path, monkeyp
 # -- inputs ------------------------------------------------------------------------------------------
 
 
-def test_scans_wait_for_odometry_and_are_dropped_without_it(tmp_path):
-    async def script(app: App):
-        await app.control.call("map.start", {})
-        await walk(app, 5, odom_delay=0.08)  # odometry arrives 80 ms after its scan
-        await settle(app)
-        a = dict(app.mapping.counters)
-        await walk(app, 3, odom=False, start=5)  # no odometry at all
-        await asyncio.sleep(0.8)
-        return a, dict(app.mapping.counters)
-
-    (a, b), _ = run_async(with_app(make_cfg(tmp_path, pair_timeout=0.3), script))
-    assert a["scans_integrated"] == 5 and a.get("dropped_unpaired", 0) == 0
-    assert b["dropped_unpaired"] == 3 and b["scans_integrated"] == 5
-
-
-def test_fallback_scan_topic(tmp_path):
-    async def script(app: App):
-        await app.control.call("map.start", {})
-        await walk(app, 6, topic="scan")  # no deskewed scans: the raw topic is used
-        await settle(app)
-        a = app.mapping.counters["scans_integrated"]
-        t = time.monotonic()
-        app.bus.publish("scan.deskewed", make_scan(t, (0.0, 0.0, 0.0)))
-        app.bus.publish("odom", make_odom(t, (0.0, 0.0, 0.0)))
-        await asyncio.sleep(0.05)
-        await walk(app, 4, topic="scan", start=6)  # deskewed is live again: raw ignored
-        await settle(app)
-        return a, app.mapping.counters["scans_integrated"]
-
-    # fallback_after far above a loaded machine's loop stalls: the raw scans after the deskewed one must
-    # arrive while it is still "live"
-    (a, b), _ = run_async(with_app(make_cfg(tmp_path, fallback_after=2.0), script))
-    assert a == 6 and b == 7
-
-
 def test_rotation_gate_skips_spinning_scans(tmp_path):
     async def script(app: App):
         await app.control.call("map.start", {})
@@ -405,24 +370,6 @@ def test_interrupted_save_is_recovered_at_start(tmp_path):
 # -- pure helpers ------------------------------------------------------------------------------------
 
 
-def test_pose_pairer():
-    p = PosePairer(tolerance=0.05, timeout=0.5)
-    assert p.pose_at(1.0, 0.0) == ("wait", None)
-    assert p.pose_at(1.0, 0.6)[0] == "drop"
-    p.add(1.0, 0.0, 0.0, 0.0, 0.1)
-    p.add(2.0, 2.0, 1.0, 0.4, 0.3)
-    v, pose = p.pose_at(1.5, 0.0)
-    assert v == "pose" and pose[:3] == pytest.approx((1.0, 0.5, 0.2)) and pose[3] == 0.3
-    assert p.pose_at(2.0, 0.0) == ("pose", (2.0, 1.0, 0.4, 0.3))
-    assert p.pose_at(2.03, 0.1) == ("wait", None)
-    assert p.pose_at(2.03, 0.6)[0] == "pose"  # timed out, within tolerance: newest
-    assert p.pose_at(2.2, 0.6)[0] == "drop"
-    assert p.pose_at(0.97, 0.0)[0] == "pose"  # just before the history, within tolerance
-    assert p.pose_at(0.5, 0.0)[0] == "drop"
-    p.add(1.5, 9.0, 9.0, 9.0)  # out of order: ignored
-    assert p.pose_at(1.5, 0.0)[1][:3] == pytest.approx((1.0, 0.5, 0.2))
-
-
 def test_trajectory_buffer_grows():
     t = Trajectory(capacity=2)
     for k in range(10):
@@ -445,3 +392,32 @@ def test_silent_sensor_shows_as_paused(tmp_path):
     (fresh, st), _ = run_async(with_app(make_cfg(tmp_path), script))
     assert fresh == 0.0
     assert st["mapping"]["paused_s"] >= 1.0 and "no scans for" in st["summary"]
+
+
+def test_the_session_runs_on_the_app_clock(tmp_path):
+    """Every time the session records comes from ``app.clock`` (what a replay sets), not the host's."""
+    fake = [1000.0]
+
+    async def script(app: App):
+        collect_events(app)
+        app.clock = lambda: fake[0]
+        await app.control.call("map.start", {})
+        for k in range(5):
+            fake[0] = 1000.0 + 0.5 * k
+            app.bus.publish("scan.registered", make_registered(fake[0], walk_pose(k)))
+        await settle(app)
+        fake[0] = 1012.5
+        st = app.status()["mapping"]
+        r = await app.control.call("map.stop", {})
+        fake[0] = 2000.0  # after the stop: the saved duration must not move
+        await asyncio.sleep(0.05)
+        return st, r, [e.stamp for e in events_of(app)], app.status()["mapping"]
+
+    (st, r, stamps, after), _ = run_async(with_app(make_cfg(tmp_path), script))
+    info = json.loads((Path(r["path"]) / "session.json").read_text())
+    assert info["monotonic_at_start"] == 1000.0 and info["duration_s"] == 12.5
+    assert st["last_scan_age_s"] == 10.5 and st["paused_s"] == 10.5 and st["duration_s"] == 12.5
+    assert stamps[0] == 1000.0 and stamps[-1] == 1012.5  # started ... stopped
+    assert after["duration_s"] == 12.5
+    tum = [ln.split()[0] for ln in (Path(r["path"]) / "trajectory.tum").read_text().splitlines() if ln[:1].isdigit()]
+    assert [float(t) for t in tum] == [1000.0, 1000.5, 1001.0, 1001.5, 1002.0]

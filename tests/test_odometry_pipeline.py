@@ -12,7 +12,7 @@ import pytest
 from algos import se2
 from algos.odometry import LaserOdometry, OdometryParams
 from runtime import config as config_mod
-from runtime.messages import ImuSample, LaserScan, Odometry
+from runtime.messages import ImuSample, LaserScan, RegisteredScan
 from runtime.pipeline2d import Pipeline2D, odometry_params
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.sections import ScoutConfig
@@ -121,7 +121,7 @@ def test_failed_matches_keep_the_prior_and_add_no_keyframe() -> None:
     assert odo.counters["failed"] == 4 and odo.fail_reasons
 
 
-def test_odometry_message_layout() -> None:
+def test_registered_message_layout() -> None:
     pipe = Pipeline2D(OdometrySettings())
     n = 361
     r, a = raycast(room_world(), (0, 0, 0), n)
@@ -130,21 +130,22 @@ def test_odometry_message_layout() -> None:
                      intensities=np.zeros(n, np.float32), time_offsets=np.zeros(n, np.float32))
     pe = pipe.process(scan)
     assert pe is not None
+    reg = pipe.last_registered()
+    assert isinstance(reg, RegisteredScan) and reg is pipe.last_registered()  # built once per scan
+    assert reg.stamp == 5.0 and reg.recv == 5.01 and reg.scan is pipe.last_deskewed()
+    assert reg.pose == tuple(float(v) for v in pe.pose) and reg.covariance.shape == (3, 3)
     pe.covariance = np.array([[1.0, 0.1, 0.2], [0.1, 2.0, 0.3], [0.2, 0.3, 3.0]])
     pe.pose = np.array([1.0, 2.0, 0.5])
-    msg = Pipeline2D.odometry_message(pe, 5.02)
-    assert isinstance(msg, Odometry) and msg.stamp == 5.0 and msg.recv == 5.02
-    assert msg.position == (1.0, 2.0, 0.0) and msg.yaw == pytest.approx(0.5)
-    c = msg.covariance
-    assert c[0, 0] == 1.0 and c[1, 1] == 2.0 and c[5, 5] == 3.0 and c[0, 5] == 0.2 and c[1, 5] == 0.3
-    assert c[2, 2] >= 1e6 and c[3, 3] >= 1e6 and c[4, 4] >= 1e6
+    msg = Pipeline2D.registered_message(pe, scan)
+    assert msg.pose == (1.0, 2.0, 0.5) and msg.frame_id == "odom" and msg.scan is scan
+    assert msg.covariance.tolist() == pe.covariance.tolist()
     assert pipe.process(scan) is None and pipe.counters["out_of_order"] == 1  # same stamp again
 
 
 def test_hooks_see_every_pose() -> None:
     pipe = Pipeline2D(OdometrySettings())
     seen: List[float] = []
-    pipe.on_pose.append(lambda scan, pe: seen.append(pe.stamp))
+    pipe.on_registered.append(lambda reg: seen.append(reg.stamp))
     n = 181
     for k in range(3):
         r, _ = raycast(room_world(), (0.05 * k, 0, 0), n)
@@ -190,7 +191,7 @@ def _scan_msg(pose, stamp: float, n: int = 361, speed: float = 0.2) -> LaserScan
                      time_offsets=dt.astype(np.float32), scan_time=0.1)
 
 
-def test_live_task_publishes_odometry_and_deskewed_scans(run_dir) -> None:
+def test_live_task_publishes_registered_scans(run_dir) -> None:
     from runtime.app import App
     from runtime.supervisor import TaskState
     from runtime.tasks import odometry as task_mod
@@ -200,8 +201,7 @@ def test_live_task_publishes_odometry_and_deskewed_scans(run_dir) -> None:
         app = App(cfg)
         specs = task_mod.build(app)
         assert [s.name for s in specs] == ["odometry"]
-        odom = app.bus.subscribe("odom", "t", depth=64, policy="all")
-        desk = app.bus.subscribe("scan.deskewed", "t", depth=64, policy="all")
+        odom = app.bus.subscribe("scan.registered", "t", depth=64, policy="all")
         st = TaskState(specs[0])
         task = asyncio.ensure_future(specs[0].run(st))
         await asyncio.sleep(0)
@@ -219,11 +219,11 @@ def test_live_task_publishes_odometry_and_deskewed_scans(run_dir) -> None:
                 if len(odom) >= k + 1:
                     break
         msgs = odom.drain()
-        assert len(msgs) == 6 and all(isinstance(m, Odometry) for m in msgs)
+        assert len(msgs) == 6 and all(isinstance(m, RegisteredScan) for m in msgs)
         # within the 2 cm the first keyframe is stretched by: it was taken before any velocity was
         # known, so its translation could not be deskewed
-        assert msgs[-1].position[0] == pytest.approx(0.1, abs=0.02)
-        assert len(desk.drain()) == 6
+        assert msgs[-1].pose[0] == pytest.approx(0.1, abs=0.02)
+        assert all(m.scan.stamp == m.stamp and m.scan.device == "lidar" for m in msgs)
         status = await app.control.handlers["odometry.status"]({})
         assert status["task"]["published"] == 6 and status["task"]["other_devices"] >= 1
         assert status["counters"]["deskew_imu"] >= 1

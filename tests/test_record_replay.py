@@ -22,7 +22,7 @@ import numpy as np
 from runtime import config as config_mod
 from runtime import replay_live as rl
 from runtime.commands.demo import tap_topic
-from runtime.messages import Odometry
+from runtime.messages import RegisteredScan
 from runtime.recording import open_recording
 from tests.conftest import run_async
 
@@ -64,12 +64,12 @@ flush_interval = 0.5
     return p
 
 
-def _collect(app: Any, out: List[Odometry]) -> None:
-    """Collect every odometry message (the demo's tap: a supervised task)."""
-    tap_topic(app, "odom", out, name="test-collector")
+def _collect(app: Any, out: List[RegisteredScan]) -> None:
+    """Collect every registered scan (the demo's tap: a supervised task)."""
+    tap_topic(app, "scan.registered", out, name="test-collector")
 
 
-def _live(cfg: Any, odom: List[Odometry]) -> Any:
+def _live(cfg: Any, odom: List[RegisteredScan]) -> Any:
     from runtime.app import App
 
     async def main() -> Any:
@@ -82,21 +82,20 @@ def _live(cfg: Any, odom: List[Odometry]) -> Any:
     return run_async(main())
 
 
-def _replay(rec_path: Path, run_dir: Path, out: Path, odom: List[Odometry]) -> Any:
+def _replay(rec_path: Path, run_dir: Path, out: Path, odom: List[RegisteredScan]) -> Any:
     records, rec = rl.recording_records(rec_path)
     cfg = rl.prepare_config(rl.config_from_recording(rec.header), out, run_dir)
     summary = run_async(rl.replay_through_app(cfg, records, on_app=lambda app: _collect(app, odom)))
     return summary, rec
 
 
-def _same(a: Odometry, b: Odometry) -> bool:
+def _same(a: RegisteredScan, b: RegisteredScan) -> bool:
     return (
         a.stamp == b.stamp
-        and np.array_equal(np.asarray(a.position), np.asarray(b.position))
-        and np.array_equal(np.asarray(a.orientation), np.asarray(b.orientation))
-        and np.array_equal(np.asarray(a.linear_velocity), np.asarray(b.linear_velocity))
-        and np.array_equal(np.asarray(a.angular_velocity), np.asarray(b.angular_velocity))
+        and np.array_equal(np.asarray(a.pose), np.asarray(b.pose))
+        and np.array_equal(np.asarray(a.twist), np.asarray(b.twist))
         and np.array_equal(np.asarray(a.covariance), np.asarray(b.covariance))
+        and a.scan.ranges.tobytes() == b.scan.ranges.tobytes()
     )
 
 
@@ -106,13 +105,13 @@ def _tum_rows(folder: Path) -> List[str]:
 
 def test_live_recording_replays_bit_identically(run_dir: Path) -> None:
     cfg = config_mod.load(_config(run_dir))
-    live: List[Odometry] = []
+    live: List[RegisteredScan] = []
     rc, app = _live(cfg, live)
     assert rc == 0
     assert len(live) >= 10, f"only {len(live)} odometry messages in {LIVE_S} s live"
     live_folder = Path(app.mapping.last_save["path"])
 
-    replayed: List[Odometry] = []
+    replayed: List[RegisteredScan] = []
     summary, rec = _replay(run_dir / "live.scoutrec", run_dir, run_dir / "replay", replayed)
     assert summary["problems"] == [] and summary["exit_code"] == 0
     assert rec.report.complete and summary["skipped"] == {}
@@ -136,7 +135,7 @@ def test_live_recording_replays_bit_identically(run_dir: Path) -> None:
     data = (run_dir / "live.scoutrec").read_bytes()
     cut = run_dir / "cut.scoutrec"
     cut.write_bytes(data[: int(len(data) * 0.6) + 7])
-    part: List[Odometry] = []
+    part: List[RegisteredScan] = []
     summary2, rec2 = _replay(cut, run_dir, run_dir / "replay-cut", part)
     assert not rec2.report.complete and rec2.report.chunks >= 1
     assert rec2.report.records < len(list(open_recording(run_dir / "live.scoutrec").records()))

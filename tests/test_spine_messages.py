@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -20,7 +21,14 @@ from runtime.messages import (
     Odometry,
     PointCloud,
     RawInput,
+    RegisteredScan,
 )
+
+
+def _scan(rng, ranges):
+    return LaserScan(stamp=2.0, recv=2.01, device="lidar", angle_min=-2.35, angle_increment=np.deg2rad(0.25),
+                     range_min=0.1, range_max=100.0, ranges=ranges, intensities=rng.uniform(0, 255, 1440).astype(np.float32),
+                     time_offsets=np.linspace(0, 0.075, 1440, dtype=np.float32), scan_time=0.1, origin=(0.1, 0.0))
 
 
 def _samples():
@@ -41,6 +49,8 @@ def _samples():
                    time_offsets=np.linspace(0, 0.1, 960, dtype=np.float32)),
         Odometry(stamp=4.0, recv=4.0, position=(1.0, 2.0, 0.0), orientation=(0, 0, math.sin(0.3), math.cos(0.3)),
                  covariance=np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-5]), degenerate=("x",), keyframe=True),
+        RegisteredScan(stamp=2.0, recv=2.01, scan=_scan(rng, ranges), pose=(1.0, -2.0, 0.3), twist=(0.5, 0.0, -0.1),
+                       covariance=np.diag([1e-4, 2e-4, 1e-5]), degenerate=("x",), keyframe=True, matched=False),
         ObstacleState(stamp=5.0, recv=5.0, level="MODERATE", nearest=1.2,
                       clusters=(ObstacleCluster(1.0, 0.5, 12, 0.2, 0.1, 1.2),), source="lidar"),
         DriveCommand(stamp=6.0, recv=6.0, action="forward", speed=150, reason="CLEAR"),
@@ -55,9 +65,7 @@ def test_catalogue_covers_every_type():
     assert {type(m) for m in _samples()} == set(ALL_MESSAGES)
 
 
-@pytest.mark.parametrize("msg", _samples(), ids=lambda m: type(m).__name__)
-def test_round_trip_bit_exact(msg):
-    back = wire.decode(wire.encode(msg))
+def _assert_same(msg, back):
     assert type(back) is type(msg)
     for name in msg.__struct_fields__:
         a, b = getattr(msg, name), getattr(back, name)
@@ -66,8 +74,15 @@ def test_round_trip_bit_exact(msg):
             assert a.tobytes() == b.tobytes()
         elif isinstance(a, float) and math.isnan(a):
             assert math.isnan(b)
+        elif isinstance(a, msgspec.Struct):  # a nested message (RegisteredScan's scan)
+            _assert_same(a, b)
         else:
             assert a == b, name
+
+
+@pytest.mark.parametrize("msg", _samples(), ids=lambda m: type(m).__name__)
+def test_round_trip_bit_exact(msg):
+    _assert_same(msg, wire.decode(wire.encode(msg)))
 
 
 def test_to_builtins_makes_json_safe_values():

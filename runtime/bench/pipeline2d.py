@@ -19,7 +19,7 @@ Timed, in receive order, exactly the code the service runs per message:
   replay``'s pipeline) with the gyro from ``imu.corrected``; a scan waits (at most ``[deskew]
   max_imu_gap``) until gyro samples cover its last beam, since the IMU reading of that instant
   arrives a few ms after the scan's last packet (inputs selected by stamp, not by arrival);
-* ``grid``: :class:`runtime.tasks.mapping.OfflineMapper` (the mapper's integration) on every pose;
+* ``grid``: :class:`runtime.tasks.mapping.builder.OfflineMapper` (the mapper's integration) on every pose;
 * ``obstacles``: :class:`runtime.tasks.obstacles.ObstacleMonitor` on every scan.
 
 Real-time factor = seconds of session / seconds of processing. Processing is measured as the process's
@@ -108,7 +108,7 @@ class Handheld2D:
         from runtime.devices.base import DeviceContext
         from runtime.pipeline2d import Pipeline2D
         from runtime.tasks.imu import ImuState
-        from runtime.tasks.mapping import OfflineMapper
+        from runtime.tasks.mapping.builder import OfflineMapper
         from runtime.tasks.obstacles import ObstacleMonitor
 
         self.app = App(cfg)
@@ -139,12 +139,12 @@ class Handheld2D:
         self.last_gyro = -math.inf
         self.held = 0
 
-        def on_pose(scan: Any, pe: Any) -> None:
+        def on_registered(reg: Any) -> None:
             c0 = time.process_time()
-            self.mapper.on_pose(scan, pe.pose)
+            self.mapper.add(reg)
             self.t["grid"] += time.process_time() - c0
 
-        self.pipe.on_pose.append(on_pose)
+        self.pipe.on_registered.append(on_registered)
 
     def feed(self, recv: float, kind: str, data: bytes) -> None:
         t = self.t

@@ -11,7 +11,7 @@ rover (:class:`runtime.bench._common.PopupWorld` on the simulated clock) or, wit
 soak's obstacles that the rover halts for, its packets through the
 real ``lakibeam`` feeder (codec, scan assembly, clock mapping), the odometry task's pipeline
 (:class:`runtime.pipeline2d.Pipeline2D`, rover profile settings, no IMU: the rover rig has none) and
-the mapper (:class:`runtime.tasks.mapping.OfflineMapper`, every pose). No loop, no sockets, no
+the mapper (:class:`runtime.tasks.mapping.builder.OfflineMapper`, every pose). No loop, no sockets, no
 Mid-360: what is left out is what the soak's RSS figure showed to be flat (latency, mailboxes).
 
 Per window: ``archive`` (odometry keyframes kept for revisits; ``revisit_max_archive`` caps it),
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     from runtime.emulators.lakibeam import LakibeamEmulator
     from runtime.pipeline2d import Pipeline2D
     from runtime.sim.scenario import build_scenario
-    from runtime.tasks.mapping import OfflineMapper
+    from runtime.tasks.mapping.builder import OfflineMapper
     import tempfile
 
     seconds = float(getattr(args, "seconds", 1800.0))
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         sub = app.bus.subscribe("scan", "odometry", depth=8, policy="latest")
         pipe = Pipeline2D(cfg.odometry, cfg.deskew)
         mapper = OfflineMapper(cfg.mapping)
-        pipe.on_pose.append(lambda scan, pe: mapper.on_pose(scan, pe.pose))
+        pipe.on_registered.append(mapper.add)
         lid = LakibeamEmulator(world, sc, ("127.0.0.1", 9), frequency=10, resolution=0.25, keep_truth=0, seed=seed,
                                timestamp_start=2**32 - 30_000_000)
         lid.reset_timeline(0.0)

@@ -28,7 +28,7 @@ PROFILE_DIR = Path(__file__).resolve().parents[1] / "sim" / "profiles"
 
 #: Bus deliveries whose age (now - the data's host receive time) the summary reports: the sensor to
 #: pose latency (odometry's result reaching the mapper), scan to obstacle state, state to decision.
-LATENCY_PATHS = ("scan->odometry", "odom->mapping", "scan->obstacles", "obstacles->decision", "imu.corrected->odometry")
+LATENCY_PATHS = ("scan->odometry", "scan.registered->mapping", "scan->obstacles", "obstacles->decision", "imu.corrected->odometry")
 
 
 def register(p: argparse.ArgumentParser) -> None:

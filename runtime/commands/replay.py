@@ -220,7 +220,7 @@ def replay(
 
     pipe = Pipeline2D(cfg.odometry, cfg.deskew)
     for h in hooks or []:
-        pipe.on_pose.append(h)
+        pipe.on_registered.append(h)
     stamps: List[float] = []
     poses: List[np.ndarray] = []
     parse_s = 0.0
@@ -295,14 +295,14 @@ def main(args: argparse.Namespace) -> int:
     show = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
     mapper = None
     if cfg.mapping.enabled:
-        from runtime.tasks.mapping import OfflineMapper
+        from runtime.tasks.mapping.builder import OfflineMapper
 
         mapper = OfflineMapper(cfg.mapping)
     map_time = [0.0]
 
-    def map_hook(scan: Any, pose: Any) -> None:
+    def map_hook(reg: Any) -> None:
         t = time.perf_counter()
-        mapper.on_pose(scan, pose)  # type: ignore[union-attr]
+        mapper.add(reg)  # type: ignore[union-attr]
         map_time[0] += time.perf_counter() - t
 
     try:

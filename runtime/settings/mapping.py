@@ -53,21 +53,12 @@ class MappingSettings(Section, frozen=True, kw_only=True):
         float, doc("skip scans while the angular rate exceeds this (rotation spikes); 0 = off", "rad/s", ge=0)
     ] = 0.0
     # -- inputs ------------------------------------------------------------------------------------
-    scan_topic: Annotated[str, doc("scans to map (deskewed by the odometry task)", min_length=1)] = "scan.deskewed"
-    fallback_scan_topic: Annotated[
-        str, doc("used while scan_topic is silent for fallback_after; empty = no fallback")
-    ] = "scan"
-    fallback_after: Annotated[float, doc("silence of scan_topic before the fallback topic is used", "s", gt=0)] = 1.0
-    odom_topic: Annotated[str, doc("poses (Odometry) the scans are placed with", min_length=1)] = "odom"
+    scan_topic: Annotated[
+        str, doc("registered scans to map (RegisteredScan: deskewed scan + pose, from the odometry task)", min_length=1)
+    ] = "scan.registered"
     imu_topic: Annotated[str, doc("IMU samples for the rotation gate (gyro norm); empty = odometry rate only")] = (
         "imu.corrected"
     )
-    pair_tolerance: Annotated[
-        float, doc("largest gap between a scan's stamp and the odometry used for it (no interpolation)", "s", gt=0)
-    ] = 0.05
-    pair_timeout: Annotated[
-        float, doc("how long a scan waits for odometry at or after its stamp before it is dropped", "s", gt=0)
-    ] = 0.5
     min_travel: Annotated[
         float, doc("integrate a scan only after this much travel since the last one (0 = every scan)", "m", ge=0)
     ] = 0.0
@@ -92,8 +83,8 @@ class MappingSettings(Section, frozen=True, kw_only=True):
     queue_depth: Annotated[
         int,
         doc(
-            "scans buffered while a save holds the map worker (then the oldest are dropped); also the most "
-            "scans handed to the worker at once",
+            "registered scans buffered while a save holds the map worker (then the oldest are dropped); "
+            "also the most scans handed to the worker at once",
             "scans",
             ge=1,
             le=4096,

@@ -210,8 +210,9 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     odom_sigma_yaw_rel: Annotated[float, doc("... plus this x the turn", ge=0)] = 0.1
     cv_sigma_xy: Annotated[float, doc("constant-velocity/IMU prior: translation sigma (0 = no prior term)", "m", ge=0)] = 0.0
     cv_sigma_yaw: Annotated[float, doc("constant-velocity/IMU prior: yaw sigma (0 = no prior term)", "rad", ge=0)] = 0.0
-    publish_topic: Annotated[str, doc("topic of the Odometry messages", min_length=1)] = "odom"
-    deskewed_topic: Annotated[str, doc("topic of the deskewed scans", min_length=1)] = "scan.deskewed"
+    publish_topic: Annotated[
+        str, doc("topic of the RegisteredScan messages (deskewed scan + pose, one per scan)", min_length=1)
+    ] = "scan.registered"
     icp: IcpSettings = IcpSettings()
     carmen: CarmenSettings = CarmenSettings()
 

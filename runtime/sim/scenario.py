@@ -27,7 +27,10 @@ from typing import TYPE_CHECKING, Any, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from runtime.paths import expand
+from runtime.sim import world as world_mod
 from runtime.sim.trajectory import HandheldWalk, RoverDrive, Trajectory
+from runtime.sim.world import World, box_segments
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
@@ -50,8 +53,6 @@ class DynamicWorld:
     :class:`runtime.sim.world.World` (everything else is the static world's)."""
 
     def __init__(self, static: Any, obstacles: Sequence[Obstacle], scenario: "Scenario") -> None:
-        from runtime.sim.world import World, box_segments
-
         self.static = static
         self.obstacles = list(obstacles)
         self._scenario = scenario
@@ -130,11 +131,7 @@ class Scenario:
 
 
 def load_world(path: str = "") -> Any:
-    from runtime.sim import world as world_mod
-
     if path:
-        from runtime.paths import expand
-
         return world_mod.World.load(expand(path))
     return world_mod.World.default()
 
@@ -186,8 +183,6 @@ def _obstacle_ahead(traj: Trajectory, t_halt: float, hold: float, sim_cfg: Any) 
 
 def scenario_for(app: "App") -> Scenario:
     """The App's shared scenario, built from ``[sim]`` on first use."""
-    sc = getattr(app, "sim", None)
-    if sc is None:
-        sc = build_scenario(app.cfg.sim)
-        app.sim = sc
-    return sc
+    if app.sim is None:
+        app.sim = build_scenario(app.cfg.sim)
+    return app.sim

@@ -85,7 +85,7 @@ class DecisionState:
         )
         self.last_obs: Optional[ObstacleState] = None
         self.last_cmd: Optional[DriveCommand] = None
-        self.last_update = time.monotonic()
+        self.last_update = app.clock()
         #: When the travel direction last changed: obstacle states whose data is older than this were
         #: classified for the other sector and do not count.
         self.direction_since = -math.inf
@@ -154,7 +154,7 @@ class DecisionState:
 
     # -- status ---------------------------------------------------------------------------------------
     def snapshot(self) -> Dict[str, Any]:
-        now = time.monotonic()
+        now = self.app.clock()
         obs = self.last_obs
         c = self.last_cmd
         return {
@@ -186,13 +186,13 @@ async def _run(st: DecisionState, state: TaskState) -> None:
     app = st.app
     sub = app.bus.subscribe("obstacles", "decision", depth=app.cfg.bus.sensor_depth, policy="latest")
     st.core.ramp.stop()
-    st.last_update = time.monotonic()
+    st.last_update = app.clock()
     tick = st.cfg.tick
     getter: Optional[asyncio.Future] = None
-    next_tick = time.monotonic()
+    next_tick = app.clock()
     try:
         while True:
-            now = time.monotonic()
+            now = app.clock()
             if now >= next_tick:
                 t0 = time.perf_counter()
                 st.publish(now)
@@ -206,7 +206,7 @@ async def _run(st: DecisionState, state: TaskState) -> None:
                     deadline = min(deadline, stale_at)
             if getter is None:
                 getter = asyncio.ensure_future(sub.get())
-            done, _ = await asyncio.wait({getter}, timeout=max(0.0, deadline - time.monotonic()))
+            done, _ = await asyncio.wait({getter}, timeout=max(0.0, deadline - app.clock()))
             if getter in done:
                 msg = getter.result()
                 getter = None
@@ -214,11 +214,11 @@ async def _run(st: DecisionState, state: TaskState) -> None:
                     msg = newer
                 t0 = time.perf_counter()
                 st.last_obs = msg
-                st.publish(time.monotonic())
+                st.publish(app.clock())
                 state.step(time.perf_counter() - t0)
-            elif st.last_obs is not None and time.monotonic() >= st.last_obs.recv + st.cfg.stale_after:
+            elif st.last_obs is not None and app.clock() >= st.last_obs.recv + st.cfg.stale_after:
                 if st.last_cmd is not None and st.last_cmd.action != "stop":
-                    st.publish(time.monotonic())
+                    st.publish(app.clock())
     finally:
         if getter is not None:
             getter.cancel()
@@ -227,7 +227,7 @@ async def _run(st: DecisionState, state: TaskState) -> None:
 
 async def _on_shutdown(st: DecisionState) -> None:
     st.shutting_down = True
-    st.publish(time.monotonic())
+    st.publish(st.app.clock())
 
 
 def build(app: "App") -> List[TaskSpec]:
@@ -244,16 +244,16 @@ def build(app: "App") -> List[TaskSpec]:
     async def cmd_stop(args: Dict[str, Any]) -> Dict[str, Any]:
         before = st.core.direction()
         st.core.hold()
-        st.set_direction_change(before, time.monotonic())
-        st.publish(time.monotonic())
+        st.set_direction_change(before, app.clock())
+        st.publish(app.clock())
         log.info("drive held by control command")
         return _mode_result()
 
     async def cmd_resume(args: Dict[str, Any]) -> Dict[str, Any]:
         before = st.core.direction()
         st.core.resume()
-        st.set_direction_change(before, time.monotonic())
-        st.publish(time.monotonic())
+        st.set_direction_change(before, app.clock())
+        st.publish(app.clock())
         log.info("drive resumed (policy)")
         return _mode_result()
 
@@ -269,8 +269,8 @@ def build(app: "App") -> List[TaskSpec]:
                 st.core.manual(direction, speed)
             except ValueError as e:
                 raise CommandError(str(e)) from None
-            st.set_direction_change(before, time.monotonic())
-            st.publish(time.monotonic())
+            st.set_direction_change(before, app.clock())
+            st.publish(app.clock())
             log.info("drive manual %s %d", direction, speed)
             return _mode_result()
 

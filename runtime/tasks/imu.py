@@ -12,6 +12,12 @@ history for the rest of Scout.
   ``yaw_between``, ``yaw_at(times)``), ``attitude()``, plus the ``imu`` status section and the
   ``imu.status`` control command. IMU device commands (calibrate, zero-yaw, ...) ask it whether the
   device is moving.
+* Is ``app.imu_relay`` (:class:`runtime.services.ImuRelay`): ``settled()`` says whether everything
+  the devices published on ``imu`` has been republished, which the odometry task waits for instead
+  of looking into this task's mailbox.
+
+Times (sample ages, "is the newest sample stale?") come from ``app.clock``, so a replay sees the
+recorded receive times as the live service saw the host clock.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import weakref
 from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 from algos.imu import ImuEstimator, ImuFilterParams, RotationHistory, rpy_from_quat, rpy_matrix
+from runtime.bus import Subscription
 from runtime.messages import ImuSample
 from runtime.stats import RateMeter, Window
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
@@ -152,6 +159,12 @@ class ImuState:
         self.params = params_from_settings(s)
         self.tracks: Dict[str, DeviceTrack] = {}
         self.primary = s.device
+        #: The task's input mailbox while it runs (for :meth:`settled`).
+        self.inbox: Optional[Subscription] = None
+
+    def settled(self) -> bool:
+        """True when no sample waits in the task's input: all were republished, in order."""
+        return self.inbox is None or not len(self.inbox)
 
     def track(self, device: str) -> DeviceTrack:
         tr = self.tracks.get(device)
@@ -173,7 +186,7 @@ class ImuState:
         tr = self._pick(device)
         if tr is None or tr.last is None:
             return None
-        if time.monotonic() - tr.last.recv > max(0.5, 2 * self.settings.still_window):
+        if self.app.clock() - tr.last.recv > max(0.5, 2 * self.settings.still_window):
             return None
         return tr.est.still
 
@@ -201,7 +214,7 @@ class ImuState:
             tr.est.reset_bias()
 
     def status(self) -> Dict[str, Any]:
-        now = time.monotonic()
+        now = self.app.clock()
         return {
             "primary": self.primary,
             "devices": {n: tr.status(now) for n, tr in self.tracks.items()},
@@ -224,6 +237,7 @@ def build(app: "App") -> List[TaskSpec]:
         return []
     state = ImuState(app)
     _STATES[app] = state
+    app.imu_relay = state
     app.status_providers["imu"] = state.status
     app.summary_providers["imu"] = state.summary
     if "imu.status" not in app.control.handlers:
@@ -235,6 +249,7 @@ def build(app: "App") -> List[TaskSpec]:
 
     async def run(ts: TaskState) -> None:
         sub = app.bus.subscribe(TOPIC_IN, "imu-task", depth=s.depth, policy="latest")
+        state.inbox = sub
         out = app.bus.topic(TOPIC_OUT)
         try:
             while True:
@@ -242,13 +257,14 @@ def build(app: "App") -> List[TaskSpec]:
                 t0 = time.perf_counter()
                 batch = [first]
                 batch += sub.drain()
-                now = time.monotonic()
+                now = app.clock()
                 for msg in batch:
                     if not isinstance(msg, ImuSample):
                         continue
                     out.publish(state.track(msg.device).process(msg, now))
                 ts.step(time.perf_counter() - t0)
         finally:
+            state.inbox = None
             sub.close()
 
     return [TaskSpec("imu", run, order=ORDER_ALGO)]

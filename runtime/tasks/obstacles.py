@@ -141,8 +141,8 @@ class ObstacleMonitor:
         self.counters["published"] += 1
         return st
 
-    def snapshot(self) -> Dict[str, Any]:
-        now = time.monotonic()
+    def snapshot(self, now: float) -> Dict[str, Any]:
+        """Status at ``now`` (the App's clock: the monitor is pure, times are passed in)."""
         st = self.last_state
         return {
             "level": None if st is None else st.level,
@@ -178,7 +178,7 @@ async def _run_obstacles(app: "App", mon: ObstacleMonitor, state: TaskState) -> 
                 newest[s.device] = s  # a backlog: only the newest scan of each source matters
             for scan in newest.values():
                 t0 = time.perf_counter()
-                out = mon.process(scan, travel_direction(app), time.monotonic())
+                out = mon.process(scan, travel_direction(app), app.clock())
                 if out is not None:
                     app.bus.publish("obstacles", out)
                 state.step(time.perf_counter() - t0)
@@ -240,7 +240,7 @@ def build(app: "App") -> List[TaskSpec]:
     if not c.enabled or not motor_devices(app):
         return []
     mon = ObstacleMonitor(c)
-    app.status_providers["obstacles"] = mon.snapshot
+    app.status_providers["obstacles"] = lambda: mon.snapshot(app.clock())
     app.summary_providers["obstacles"] = lambda: (
         f"obstacles {mon.last_state.level}" if mon.last_state is not None else "obstacles: no scan"
     )

@@ -1,4 +1,4 @@
-"""The odometry task: LaserScan (+ bias-corrected IMU) -> deskew -> PL-ICP -> Odometry on ``odom``.
+"""The odometry task: LaserScan (+ bias-corrected IMU) -> deskew -> PL-ICP -> RegisteredScan.
 
 Subscribes ``[odometry] scan_topic`` (``scan``, policy ``latest``: if matching falls behind, old scans
 are dropped, never queued) and ``imu_topic`` (``imu.corrected``, the imu task's bias-corrected
@@ -17,15 +17,17 @@ bytes and receive times, never on thread or loop timing. Each scan therefore get
 samples with ``stamp`` before the scan's last beam plus the first one at or after it (later ones are
 held back for the next scan; the gyro buffer's horizon cut depends on the newest sample it holds),
 counting only samples received (``recv``) by the scan's deadline ``scan.recv + max_imu_gap``.
-Before deciding, the task waits until the imu task's mailbox is empty, so every sample received
-before the decision point has come through it (the imu task republishes synchronously). Time comes
+Before deciding, the task waits until the imu task reports it has passed on everything it was given
+(``app.imu_relay.settled()``, a typed service of the imu task; the imu task republishes
+synchronously), so every sample received before the decision point has come through it. Time comes
 from ``app.clock``: host monotonic live, the last replayed receive time in replay. Scans are
 matched one at a time in order (one worker thread). What can still differ from a replay: a scan
 dropped live because matching fell ``sensor_depth`` scans behind (counted in the bus stats).
 
-Published per scan: ``Odometry`` (pose in ``odom``, body twist, 6×6 covariance, degenerate
-directions, keyframe flag) on ``publish_topic`` and the deskewed scan on ``deskewed_topic``, both
-with the scan's ``stamp``/``recv``. A gap of more than ``max_scan_gap`` between scans zeroes the
+Published per scan, once: a :class:`runtime.messages.RegisteredScan` on ``publish_topic``
+(``scan.registered``): the deskewed scan with its pose in ``odom``, body twist, 3×3 covariance,
+degenerate directions and keyframe flag, with the scan's ``stamp``/``recv``; the mapper consumes it
+as it is (no join by timestamp). A gap of more than ``max_scan_gap`` between scans zeroes the
 constant-velocity model (the motion during the gap is unknown). Control commands:
 ``odometry.status`` and ``odometry.reset`` (forget the map, restart at the origin).
 """
@@ -134,11 +136,9 @@ class OdometryRunner:
         """Publish the results of :meth:`compute` (call on the loop: the bus is not thread-safe)."""
         if pe is None:
             return False
-        bus = self.app.bus
-        bus.publish(self.cfg.publish_topic, Pipeline2D.odometry_message(pe, scan.recv))
-        desk = self.pipeline.last_deskewed()
-        if desk is not None:
-            bus.publish(self.cfg.deskewed_topic, desk)
+        reg = self.pipeline.last_registered()
+        assert reg is not None
+        self.app.bus.publish(self.cfg.publish_topic, reg)
         self.counters["published"] += 1
         return True
 
@@ -200,18 +200,18 @@ class OdometryRunner:
         return w is not None and self.app.clock() <= w
 
 
-def _upstream_settled(app: "App", topic: str, name: str = "imu-task") -> bool:
-    """True when the imu task's mailbox on ``topic`` is empty: everything the devices published there
-    has been republished on ``imu.corrected`` (the imu task does that synchronously, in order)."""
-    t = app.bus.topics().get(topic)
-    return t is None or not any(len(s) for s in t.subscribers if s.name == name)
+def _upstream_settled(app: "App") -> bool:
+    """True when the imu task has republished on ``imu.corrected`` everything the devices gave it
+    (or there is no imu task to wait for)."""
+    relay = app.imu_relay
+    return relay is None or relay.settled()
 
 
 async def _await_imu(runner: OdometryRunner, imu: Any, need: float, deadline: float) -> None:
     """Collect IMU samples until one received by ``deadline`` reaches ``need``, or until no such
     sample can come any more (the clock is past the deadline and the imu task's input is empty)."""
     app = runner.app
-    replay = bool(getattr(app, "replay", False))
+    replay = app.replay
     runner.waiting_until = deadline
     runner.counters["imu_waits"] += 1
     waiting = (runner.cfg.scan_topic, "odometry")  # the next scans wait with this one
@@ -223,7 +223,7 @@ async def _await_imu(runner: OdometryRunner, imu: Any, need: float, deadline: fl
             if runner.covered(need, deadline):
                 return
             now = app.clock()
-            if now > deadline and ((_upstream_settled(app, "imu") and not len(imu)) or now > deadline + UPSTREAM_GRACE):
+            if now > deadline and ((_upstream_settled(app) and not len(imu)) or now > deadline + UPSTREAM_GRACE):
                 runner.counters["imu_timeouts"] += 1
                 return
             if replay:
@@ -271,7 +271,7 @@ async def _run(runner: OdometryRunner, state: TaskState) -> None:
                 if imu is not None:
                     # Every IMU sample received before the scan must be in hand before deciding
                     # (bounded: an imu task that is down or restarting must not hold odometry up).
-                    while not _upstream_settled(app, "imu") and app.clock() < scan.recv + UPSTREAM_GRACE:
+                    while not _upstream_settled(app) and app.clock() < scan.recv + UPSTREAM_GRACE:
                         await asyncio.sleep(0.0005)
                     for m in imu.drain():
                         runner.add_imu(m)

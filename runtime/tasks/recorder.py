@@ -61,12 +61,12 @@ def build(app: "App") -> List[TaskSpec]:
             "host": socket.gethostname(),
             "scout": __version__,
             "devices": {n: c.config.type_name for n, c in app.devices.items()},
-            "monotonic_at_start": time.monotonic(),
+            "monotonic_at_start": app.clock(),
         }
         writer = await loop.run_in_executor(None, lambda: RecordingWriter(path, header, rc.chunk_bytes))
         state["writer"], state["path"] = writer, str(path)
         log.info("recording raw input to %s", path)
-        last_flush = time.monotonic()
+        last_flush = app.clock()
         try:
             while True:
                 try:
@@ -76,7 +76,7 @@ def build(app: "App") -> List[TaskSpec]:
                         full = writer.add(r) or full
                 except asyncio.TimeoutError:
                     full = False
-                now = time.monotonic()
+                now = app.clock()
                 if full or now - last_flush >= rc.flush_interval:
                     chunk = writer.take_chunk()
                     if chunk is not None:

@@ -1,0 +1,136 @@
+"""Saving and discarding a mapping session's folder (the map worker's file jobs and session.json).
+
+Times: session.json's ``monotonic_at_start`` and ``duration_s`` come from the App's clock (the one
+clock of the tasks, so a replay records the recording's times); the wall-clock dates (``started``,
+``last_save.at``, the folder name) are for people only; a save's own duration is measured with
+``time.perf_counter`` (it is the cost of the write, not a time of the data).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Dict
+
+import msgspec
+import numpy as np
+
+from algos.grid import OccupancyGrid
+from runtime import mapfiles
+from runtime.control import CommandError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from runtime.tasks.mapping.session import MappingSession
+
+log = logging.getLogger("scout.mapping")
+
+
+def now_iso() -> str:
+    """The wall-clock date and time, for people (session.json, status): never used to measure."""
+    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def save_job(
+    folder: Path,
+    grid: OccupancyGrid,
+    traj: np.ndarray,
+    meta: Dict[str, Any],
+    occ: float,
+    free: float,
+    png: bool,
+    level: int,
+) -> mapfiles.SaveResult:
+    """The worker's part of a save (the whole folder, atomically)."""
+    return mapfiles.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level)
+
+
+def remove_session(maps_dir: Path, folder: Path) -> bool:
+    """Delete a discarded session folder and repoint ``latest`` at the newest remaining one."""
+    removed = False
+    if folder.is_dir() and folder.parent.resolve() == maps_dir.resolve():
+        shutil.rmtree(folder, ignore_errors=True)
+        removed = not folder.exists()
+    link = maps_dir / mapfiles.LATEST
+    try:
+        target = link.resolve() if link.is_symlink() else None
+        if target is None or not target.exists():
+            rest = mapfiles.session_folders(maps_dir)
+            mapfiles.point_latest(maps_dir, rest[-1] if rest else None)
+    except (OSError, mapfiles.MapSaveError) as e:
+        log.warning("could not repoint %s: %s", link, e)
+    return removed
+
+
+def session_meta(m: "MappingSession", why: str) -> Dict[str, Any]:
+    """session.json's content (besides what :func:`runtime.mapfiles.save_session` adds)."""
+    app = m.app
+    return {
+        "session": m.session_name,
+        "saved_because": why,
+        "started": m.started_wall.isoformat(timespec="seconds") if m.started_wall else None,
+        "duration_s": round(m.end_time() - m.started_mono, 3) if m.started_mono else None,
+        "monotonic_at_start": m.started_mono,
+        "versions": mapfiles.versions(),
+        "counters": dict(m.counters),
+        "grid": {
+            "resolution": m.cfg.resolution,
+            "tiles": len(m.grid.tiles),
+            "memory_bytes": m.grid.memory_bytes(),
+            "gated_by_rotation": m.builder.gate.skipped,
+        },
+        "timings": {"tasks": app.supervisor.snapshot(), "loop_stall_ms": app.stall.lags.summary(1e3)},
+        "config": msgspec.to_builtins(app.cfg, enc_hook=str),
+        "config_path": app.cfg.source,
+    }
+
+
+async def save(m: "MappingSession", why: str) -> Dict[str, Any]:
+    """Save the session folder on the worker; returns a summary or raises CommandError."""
+    async with m.save_lock:
+        folder = m.folder
+        if folder is None:
+            raise CommandError("no mapping session to save")
+        m.saving += 1
+        m.event("saving", str(folder))
+        meta = session_meta(m, why)
+        traj = m.trajectory.array()
+        s = m.cfg
+        t0 = time.perf_counter()
+        try:
+            res = await m.in_worker(
+                save_job, folder, m.grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression
+            )
+        except mapfiles.MapSaveError as e:
+            m.counters["save_failures"] += 1
+            m.last_error = f"save failed: {e.reason}"
+            m.last_save = {"ok": False, "why": why, "error": e.reason, "path": e.path, "at": now_iso()}
+            log.error("saving session %s failed: %s (%s); the previous files are kept", m.session_name, e.reason, e.path)
+            m.saving -= 1
+            m.event("save_failed", str(folder), e.reason)
+            raise CommandError(f"save failed: {e.reason} ({e.path})") from None
+        except BaseException:
+            m.saving -= 1
+            raise
+        m.saving -= 1
+        dt = time.perf_counter() - t0
+        m.counters["saves"] += 1
+        m.last_save = {
+            "ok": True,
+            "why": why,
+            "path": str(folder),
+            "at": now_iso(),
+            "duration_s": round(dt, 3),
+            "width": res.width,
+            "height": res.height,
+            "timings_s": {k: round(v, 4) for k, v in res.timings.items()},
+        }
+        if m.last_error.startswith("save failed"):
+            m.last_error = ""
+        log.info("saved session %s (%s, %d x %d cells, %.2f s) to %s", m.session_name, why, res.width, res.height, dt, folder)
+        m.event("saved", str(folder))
+        out = m.status()
+        out.update({"path": str(folder), "files": sorted(res.files), "save_s": round(dt, 3)})
+        return out
