@@ -109,19 +109,17 @@ async def settle(app: App, timeout: float = 3.0) -> None:
         await asyncio.sleep(0.01)
 
 
-def events_of(app: App) -> List[MappingEvent]:
-    return app._test_events  # type: ignore[attr-defined]
-
-
-def collect_events(app: App) -> None:
+def collect_events(app: App) -> List[MappingEvent]:
+    """Every MappingEvent published from now on, in a list that fills as they come."""
     sub = app.bus.subscribe("mapping", "test", depth=256, policy="all")
-    app._test_events = []  # type: ignore[attr-defined]
+    events: List[MappingEvent] = []
 
     async def pump() -> None:
         async for ev in sub:
-            app._test_events.append(ev)  # type: ignore[attr-defined]
+            events.append(ev)
 
     asyncio.ensure_future(pump())
+    return events
 
 
 # -- the state machine -------------------------------------------------------------------------------
@@ -129,7 +127,7 @@ def collect_events(app: App) -> None:
 
 def test_start_snapshot_stop_writes_a_full_session(tmp_path):
     async def script(app: App):
-        collect_events(app)
+        events = collect_events(app)
         r = await app.control.call("map.start", {})
         assert r["state"] == "mapping"
         folder = Path(r["folder"])
@@ -172,7 +170,7 @@ def test_start_snapshot_stop_writes_a_full_session(tmp_path):
 
 def test_events_and_toggle(tmp_path):
     async def script(app: App):
-        collect_events(app)
+        events = collect_events(app)
         r = await app.control.call("map.toggle", {})
         assert r["state"] == "mapping"
         await walk(app, 8)
@@ -185,7 +183,7 @@ def test_events_and_toggle(tmp_path):
         dup = await app.control.call("map.start", {})
         assert dup["note"] == "already mapping" and dup["session"] == again["session"]
         await asyncio.sleep(0.05)
-        return [(e.event, e.state) for e in events_of(app)]
+        return [(e.event, e.state) for e in events]
 
     evs, rc = run_async(with_app(make_cfg(tmp_path), script))
     assert evs[:5] == [("started", "mapping"), ("saving", "saving"), ("saved", "idle"), ("stopped", "idle"),
@@ -268,12 +266,12 @@ def test_unwritable_maps_dir_is_reported_and_refuses_start(tmp_path):
     blocker.write_text("a file where the folder should be")
 
     async def script(app: App):
-        collect_events(app)
+        events = collect_events(app)
         await asyncio.sleep(0.2)
         st = app.status()["mapping"]
         with pytest.raises(CommandError, match="cannot start mapping: maps_dir"):
             await app.control.call("map.start", {})
-        return st, [(e.event, e.error) for e in events_of(app)], app.status()["summary"]
+        return st, [(e.event, e.error) for e in events], app.status()["summary"]
 
     (st, evs, summary), rc = run_async(with_app(make_cfg(tmp_path), script))
     assert st["state"] == "idle" and st["maps_dir_problem"]
@@ -285,7 +283,7 @@ def test_unwritable_maps_dir_is_reported_and_refuses_start(tmp_path):
 
 def test_save_failure_keeps_the_previous_files_and_is_reported(tmp_path, monkeypatch):
     async def script(app: App):
-        collect_events(app)
+        events = collect_events(app)
         r = await app.control.call("map.start", {})
         await walk(app, 8)
         await settle(app)
@@ -306,7 +304,7 @@ def test_save_failure_keeps_the_previous_files_and_is_reported(tmp_path, monkeyp
         after = {p.name: p.read_bytes() for p in folder.iterdir()}
         monkeypatch.setattr(mapfiles, "_write", real)
         ok = await app.control.call("map.stop", {})
-        return before, after, st, ok, [(e.event, e.error) for e in events_of(app)]
+        return before, after, st, ok, [(e.event, e.error) for e in events]
 
     (before, after, st, ok, evs), _ = run_async(with_app(make_cfg(tmp_path), script))
     assert before == after
@@ -399,7 +397,7 @@ def test_the_session_runs_on_the_app_clock(tmp_path):
     fake = [1000.0]
 
     async def script(app: App):
-        collect_events(app)
+        events = collect_events(app)
         app.clock = lambda: fake[0]
         await app.control.call("map.start", {})
         for k in range(5):
@@ -411,7 +409,7 @@ def test_the_session_runs_on_the_app_clock(tmp_path):
         r = await app.control.call("map.stop", {})
         fake[0] = 2000.0  # after the stop: the saved duration must not move
         await asyncio.sleep(0.05)
-        return st, r, [e.stamp for e in events_of(app)], app.status()["mapping"]
+        return st, r, [e.stamp for e in events], app.status()["mapping"]
 
     (st, r, stamps, after), _ = run_async(with_app(make_cfg(tmp_path), script))
     info = json.loads((Path(r["path"]) / "session.json").read_text())

@@ -4,7 +4,8 @@ Both consume the same :class:`runtime.messages.RegisteredScan` (the 2D pipeline'
 its pose) the same way: :meth:`MapBuilder.accept` appends the pose to the trajectory and decides
 whether the scan goes into the grid (rotation gate, ``min_travel``/``min_turn`` throttle), and
 :func:`integrate` puts it there. The live session runs ``accept`` on the loop and ``integrate`` on
-its map worker; :class:`OfflineMapper` runs both inline. Sans-IO: no loop, no threads, no clock.
+its map worker; :class:`OfflineMapper` runs both inline. Sans-IO: no loop, no threads, no clock
+(``time.perf_counter`` only measures how long an integration took).
 """
 
 from __future__ import annotations
@@ -148,28 +149,16 @@ class MapBuilder:
         self.last_integrated = None
 
 
-class OfflineMapper:
+class OfflineMapper(MapBuilder):
     """The map of an offline pipeline (``scout replay``, benchmarks): ``pipeline.on_registered.append(
     mapper.add)``, then :meth:`save` writes the session files into a folder."""
 
-    def __init__(self, settings: "MappingSettings") -> None:
-        self.settings = settings
-        self.builder = MapBuilder(settings)
-
-    @property
-    def grid(self) -> OccupancyGrid:
-        return self.builder.grid
-
-    @property
-    def trajectory(self) -> Trajectory:
-        return self.builder.trajectory
-
     def add(self, reg: RegisteredScan) -> bool:
         """Map one registered scan; False when it was refused or had no usable beam."""
-        pose = self.builder.accept(reg)
+        pose = self.accept(reg)
         if pose is None:
             return False
-        done = integrate(self.builder.grid, reg.scan, pose)
+        done = integrate(self.grid, reg.scan, pose)
         return done is not None and not isinstance(done, tuple)
 
     def save(self, folder: Any, meta: Optional[Dict[str, Any]] = None) -> mapfiles.SaveResult:

@@ -329,11 +329,14 @@ class MappingSession:
             async for msg in sub:
                 self._consume(msg)
 
-        consumers = [asyncio.ensure_future(consume(s)) for s in subs]
         self._st = st
+        consumers: List["asyncio.Future[None]"] = []
         try:
             if not self._checked:
+                # before consuming: scans published meanwhile wait in the inbox, so an autostarted
+                # session maps from the first one on (not from wherever the check happened to end)
                 await self._first_check()
+            consumers = [asyncio.ensure_future(consume(s)) for s in subs]
             while True:
                 for c in consumers:
                     if c.done():
