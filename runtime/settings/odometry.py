@@ -217,8 +217,9 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     ] = 0.01
     max_speed: Annotated[float, doc("cap of that twist's speed (0 = no cap)", "m/s", ge=0)] = 10.0
     max_turn_rate: Annotated[float, doc("cap of that twist's turn rate (0 = no cap)", "rad/s", ge=0)] = 10.0
-    publish_topic: Annotated[str, doc("topic of the Odometry messages", min_length=1)] = "odom"
-    deskewed_topic: Annotated[str, doc("topic of the deskewed scans", min_length=1)] = "scan.deskewed"
+    publish_topic: Annotated[
+        str, doc("topic of the RegisteredScan messages (deskewed scan + pose, one per scan)", min_length=1)
+    ] = "scan.registered"
     icp: IcpSettings = IcpSettings()
     carmen: CarmenSettings = CarmenSettings()
 
