@@ -8,7 +8,7 @@ enough for the scan plane that do not contain the route: the central block, shel
 
 * The map frame is the odometry's (its origin is the start pose); the world frame is the
   simulator's. The transform between them is the SE(2) alignment of the session's
-  ``trajectory.tum`` to its ``ground_truth.tum`` (the one ``scout demo``'s ATE uses), so a small
+  ``trajectory.tum`` to its ``ground_truth_world.tum`` (the world-frame copy of the ground truth the ATE uses), so a small
   trajectory error does not show up as map error and a large one does.
 * A free cell is judged by its centre. Cells whose centre is within ``margin`` (default one cell) of
   a wall straddle it at the map's quantisation and are counted as neither: they say nothing about
@@ -186,12 +186,12 @@ def check_session(
     folder: Union[str, Path], world: Any, scan_height: float = 0.0, margin: Optional[float] = None
 ) -> MapCheck:
     """Check the map a ``scout demo`` session saved (``map.pgm``, ``map.yaml``, ``trajectory.tum``,
-    ``ground_truth.tum``) against ``world``; ``margin`` defaults to one map cell."""
+    ``ground_truth_world.tum``) against ``world``; ``margin`` defaults to one map cell."""
     d = Path(folder)
     res, origin = read_map_yaml(d / "map.yaml")
     free = read_pgm(d / "map.pgm") == PGM_FREE
     ts, ps = load_tum(str(d / "trajectory.tum"))
-    gs, gp = load_tum(str(d / "ground_truth.tum"))
+    gs, gp = load_tum(str(d / "ground_truth_world.tum"))  # the world frame: the map is compared with the world
     T = ate(ts, ps, gs, gp, 0.02)["alignment"]
     route = gp[:1, :2]
     m = res if margin is None else margin
@@ -201,7 +201,7 @@ def check_session(
 def _main(argv: Optional[Sequence[str]] = None) -> int:
     """``python -m runtime.sim.mapcheck SESSION_DIR [--margin M] [--world FILE]``: print the figures."""
     ap = argparse.ArgumentParser(prog="python -m runtime.sim.mapcheck", description=__doc__.split("\n\n")[0])
-    ap.add_argument("session", help="a session folder (map.pgm, map.yaml, trajectory.tum, ground_truth.tum)")
+    ap.add_argument("session", help="a session folder (map.pgm, map.yaml, trajectory.tum, ground_truth_world.tum)")
     ap.add_argument("--world", default="", help="world file (default: the shipped one)")
     ap.add_argument("--scan-height", type=float, default=0.3, help="scan plane height (m; default 0.3)")
     ap.add_argument("--margin", type=float, default=None, help="wall margin (m; default one cell)")
