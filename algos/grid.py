@@ -67,28 +67,30 @@ def logit(p: float) -> float:
 
 @dataclass(frozen=True)
 class GridParams:
-    """Parameters of :class:`OccupancyGrid` (SI units). ``check()`` lists inconsistent values."""
+    """Parameters of :class:`OccupancyGrid` (SI units). ``check()`` lists inconsistent values.
 
-    resolution: float = 0.05
-    p_hit: float = 0.7
-    p_miss: float = 0.4
-    p_min: float = 0.12
-    p_max: float = 0.97
+    No defaults here: ``[mapping]`` (runtime/settings/mapping.py) is the one place they live."""
+
+    resolution: float
+    p_hit: float
+    p_miss: float
+    p_min: float
+    p_max: float
     #: Returns beyond this are not marked as hits; every ray clears at most this far (m).
-    max_range: float = 30.0
+    max_range: float
     #: How far a beam without a return (+inf, or >= the sensor's range_max) clears (m), at most the
     #: sensor's range_max; 0 = not at all. NaN (never measured) never clears. Short by default,
     #: like Cartographer's ``missing_data_ray_length`` (5 m): "no return" also happens on glass and
     #: black surfaces, and clearing far through them erases real walls.
-    no_return_range: float = 5.0
-    tile_size: int = 64
+    no_return_range: float
+    tile_size: int
     #: Time constant of the exponential decay of every cell towards unknown (s); 0 = no decay.
-    decay_time: float = 0.0
+    decay_time: float
     #: Largest bounding box of observed cells (width × height, cells) a scan may grow the map to; a
     #: scan beyond it is rejected and counted. 0 = unbounded; never less than the active window (one
     #: scan's reach must always fit). A save needs about 6 bytes per cell of the box while it runs, so
     #: the default (16 M cells: 200 m × 200 m at 0.05 m) keeps it near 100 MB.
-    max_cells: int = DEFAULT_MAX_CELLS
+    max_cells: int
 
     def check(self) -> List[str]:
         problems = []
@@ -197,8 +199,8 @@ class OccupancyGrid:
     scan, then :meth:`classify` (or :mod:`runtime.mapsave`) to save it.
     """
 
-    def __init__(self, params: Optional[GridParams] = None) -> None:
-        self.params = params or GridParams()
+    def __init__(self, params: GridParams) -> None:
+        self.params = params
         problems = self.params.check()
         if problems:
             raise ValueError("; ".join(problems))

@@ -14,16 +14,19 @@ from typing import Any
 from algos.cloud_to_scan import CloudToScanParams
 from algos.decision import DriveDecision, Ramp
 from algos.icp import IcpParams, Matcher
+from algos.grid import GridParams
 from algos.imu import ImuFilterParams, RotationHistory
 from algos.obstacles import Footprint, ObstacleParams
 from algos.odometry import OdometryParams
 from runtime.pipeline2d import icp_params, odometry_params
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
+from runtime.settings.mapping import MappingSettings
 from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import OdometrySettings
 from runtime.tasks.decision import drive_decision
 from runtime.tasks.imu import params_from_settings
+from runtime.tasks.mapping.builder import grid_params
 from runtime.tasks.obstacles import cloud_params, params_from
 
 
@@ -47,6 +50,11 @@ def table(**overrides: Any) -> dict:
         raise TypeError(f"not a table knob: {sorted(unknown)}")
     out.update(overrides)
     return out
+
+
+def grid(**overrides: Any) -> GridParams:
+    """``[mapping]`` grid defaults, with ``overrides`` (GridParams' own names: ``max_cells``)."""
+    return replace(grid_params(MappingSettings()), **overrides)
 
 
 def matcher(**overrides: Any) -> Matcher:

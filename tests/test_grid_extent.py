@@ -20,6 +20,7 @@ from algos.grid import GridParams, OccupancyGrid, window_side
 from runtime.app import App
 from tests.conftest import run_async
 from tests.test_mapping_session import make_cfg, make_registered, settle, walk, with_app
+from tests import product_params as pp
 
 ANG = np.linspace(-0.75 * math.pi, 0.75 * math.pi, 541)
 
@@ -29,7 +30,7 @@ def ring(r: float = 8.0) -> np.ndarray:
 
 
 def test_a_scan_at_a_wild_pose_is_refused_and_counted():
-    g = OccupancyGrid(GridParams(resolution=0.05, max_range=30.0))
+    g = OccupancyGrid(pp.grid(resolution=0.05, max_range=30.0))
     assert g.integrate((0.0, 0.0, 0.0), ring(), ANG)
     before = g.observed_bounds()
     assert not g.integrate((400.0, 400.0, 0.0), ring(), ANG)  # 8000 x 8000 cells: 64 M > 16 M
@@ -45,7 +46,7 @@ def test_a_scan_at_a_wild_pose_is_refused_and_counted():
 
 
 def test_the_cap_admits_growth_up_to_it_and_never_refuses_one_scan():
-    p = GridParams(resolution=0.1, max_range=10.0, max_cells=1)
+    p = pp.grid(resolution=0.1, max_range=10.0, max_cells=1)
     g = OccupancyGrid(p)
     side = window_side(p.max_range, p.resolution, p.tile_size)
     assert g.max_cells == side * side  # raised to the active window: one scan always fits
@@ -58,8 +59,8 @@ def test_the_cap_admits_growth_up_to_it_and_never_refuses_one_scan():
     assert (x1 - x0 + 1) * (y1 - y0 + 1) <= g.max_cells
     assert g.stats.rejected_extent == results.count(False)
     # 0 = unbounded
-    assert OccupancyGrid(GridParams(max_cells=0)).max_cells == 0
-    assert GridParams(max_cells=-1).check()
+    assert OccupancyGrid(pp.grid(max_cells=0)).max_cells == 0
+    assert pp.grid(max_cells=-1).check()
 
 
 def test_the_session_does_not_map_a_wild_pose_and_counts_it(tmp_path):

@@ -11,6 +11,7 @@ import pytest
 from algos.grid import GridParams, Keyframe, OccupancyGrid, build_from_keyframes, logit
 from algos.raytrace import trace_rays
 from algos.scan_pose import RotationGate, interpolate_pose
+from tests import product_params as pp
 
 
 class ReferenceGrid:
@@ -54,7 +55,7 @@ def random_scan(rng, n=90, rmax=4.0):
 
 def test_window_and_tiles_equal_the_reference_along_a_long_walk():
     """Many re-centrings of the active window (short max_range, small tiles) lose nothing."""
-    p = GridParams(resolution=0.1, max_range=3.0, no_return_range=1.5, tile_size=16)
+    p = pp.grid(resolution=0.1, max_range=3.0, no_return_range=1.5, tile_size=16)
     g = OccupancyGrid(p)
     ref = ReferenceGrid(p)
     rng = np.random.default_rng(7)
@@ -77,7 +78,7 @@ def test_window_and_tiles_equal_the_reference_along_a_long_walk():
 
 def test_growth_in_every_direction_without_a_preset_size():
     # max_cells=0: the extent cap (see tests/test_grid_extent.py) would refuse the far spots
-    g = OccupancyGrid(GridParams(resolution=0.05, max_range=10.0, tile_size=64, max_cells=0))
+    g = OccupancyGrid(pp.grid(resolution=0.05, max_range=10.0, tile_size=64, max_cells=0))
     ang = np.linspace(-math.pi, math.pi, 360, endpoint=False)
     spots = [(0, 0), (400, 0), (-400, 0), (0, 400), (0, -400), (-300, -350), (350, 300)]
     for x, y in spots:
@@ -94,7 +95,7 @@ def test_growth_in_every_direction_without_a_preset_size():
 
 
 def test_classify_thresholds_are_strict_like_nav2():
-    g = OccupancyGrid(GridParams(resolution=1.0, max_range=10.0, tile_size=8))
+    g = OccupancyGrid(pp.grid(resolution=1.0, max_range=10.0, tile_size=8))
     g.integrate((0.5, 0.5, 0.0), [3.0], [0.0])  # cells 0..2 p=0.4, cell 3 p=0.7
     codes, (x0, y0) = g.classify(0.69, 0.41)
     row = codes[0 - y0]
@@ -106,7 +107,7 @@ def test_classify_thresholds_are_strict_like_nav2():
 
 
 def test_classify_layout_rows_start_at_lowest_y():
-    g = OccupancyGrid(GridParams(resolution=1.0, max_range=10.0, tile_size=8))
+    g = OccupancyGrid(pp.grid(resolution=1.0, max_range=10.0, tile_size=8))
     g.integrate((0.5, 0.5, 0.0), [2.0], [math.pi / 2])  # up: (0,0),(0,1) free, (0,2) hit
     codes, (x0, y0) = g.classify(0.65, 0.45)
     assert (x0, y0) == (0, 0) and codes.shape == (3, 1)
@@ -117,13 +118,13 @@ def test_classify_layout_rows_start_at_lowest_y():
 
 
 def test_empty_map_classifies_to_one_unknown_cell():
-    g = OccupancyGrid()
+    g = OccupancyGrid(pp.grid())
     codes, origin = g.classify()
     assert codes.shape == (1, 1) and codes[0, 0] == -1 and origin == (0, 0)
 
 
 def test_decay_fades_cells_towards_unknown():
-    p = GridParams(resolution=1.0, max_range=10.0, tile_size=8, decay_time=10.0)
+    p = pp.grid(resolution=1.0, max_range=10.0, tile_size=8, decay_time=10.0)
     g = OccupancyGrid(p)
     g.integrate((0.5, 0.5, 0.0), [3.0], [0.0], stamp=0.0)
     lh = logit(0.7)
@@ -154,7 +155,7 @@ def test_rotation_gate():
 
 
 def test_rebuild_from_keyframes_equals_integration_and_follows_moved_poses():
-    p = GridParams(resolution=0.1, max_range=5.0, tile_size=16)
+    p = pp.grid(resolution=0.1, max_range=5.0, tile_size=16)
     rng = np.random.default_rng(1)
     kfs = []
     for k in range(12):

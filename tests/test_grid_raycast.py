@@ -10,8 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from algos import raytrace as RT
-from algos.grid import GridParams, OccupancyGrid, logit
+from algos.grid import OccupancyGrid, logit
 from algos.raytrace import trace_rays
+from tests import product_params as pp
 
 
 def cells(start, end, res=1.0):
@@ -126,7 +127,7 @@ def test_many_rays_at_once_equal_single_rays():
 def grid1(**kw):
     p = dict(resolution=1.0, max_range=10.0, no_return_range=2.0, tile_size=8)
     p.update(kw)
-    return OccupancyGrid(GridParams(**p))
+    return OccupancyGrid(pp.grid(**p))
 
 
 def test_one_beam_marks_free_cells_and_its_hit():
@@ -228,11 +229,11 @@ def test_mismatched_lengths_and_bad_pose_raise():
 
 def test_params_are_checked():
     with pytest.raises(ValueError):
-        OccupancyGrid(GridParams(p_hit=0.4))
+        OccupancyGrid(pp.grid(p_hit=0.4))
     with pytest.raises(ValueError):
-        OccupancyGrid(GridParams(no_return_range=50.0, max_range=30.0))
+        OccupancyGrid(pp.grid(no_return_range=50.0, max_range=30.0))
     with pytest.raises(ValueError):  # the active window would need > 128 MB
-        OccupancyGrid(GridParams(resolution=0.01, max_range=60.0))
+        OccupancyGrid(pp.grid(resolution=0.01, max_range=60.0))
 
 
 # -- shared cells crossed once (covered_fraction): the same cells, fewer crossings ---------------------
@@ -283,7 +284,7 @@ def test_covered_fraction_keeps_unbracketed_rays_whole():
 def test_integration_is_the_same_with_and_without_thinning():
     maps = []
     for thin in (True, False):
-        g = OccupancyGrid(GridParams(resolution=0.05, max_range=20.0, tile_size=32))
+        g = OccupancyGrid(pp.grid(resolution=0.05, max_range=20.0, tile_size=32))
         g.thin_rays = thin
         rs = np.random.default_rng(11)
         for k in range(15):

@@ -17,15 +17,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from algos.grid import GridParams, OccupancyGrid
+from algos.grid import OccupancyGrid
 from drivers.formats import atomic
 from runtime import mapsave
 from tests.test_mapfiles_format import nav2_load, parse_yaml_subset
+from tests import product_params as pp
 
 
 def versioned_grid(v: int, res: float = 0.1, beams: int = 90) -> OccupancyGrid:
     """A map whose extent depends on ``v`` (so mismatched map.yaml/map.pgm pairs are detectable)."""
-    g = OccupancyGrid(GridParams(resolution=res, max_range=6.0, tile_size=32))
+    g = OccupancyGrid(pp.grid(resolution=res, max_range=6.0, tile_size=32))
     reach = 1.0 + (v % 7) * 0.7
     ang = np.linspace(-math.pi, math.pi, beams, endpoint=False)
     for _ in range(4):

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from algos.grid import GridParams, OccupancyGrid
+from algos.grid import OccupancyGrid
 from drivers.formats import nav2map, png, preview, tum
 from runtime import mapsave
+from tests import product_params as pp
 
 # -- an independent Nav2-style loader --------------------------------------------------------------
 
@@ -128,7 +129,7 @@ def known_grid():
     """A sensor at (1.05, 2.05) sees a wall 2 m east and a post 1 m north; nothing south or west.
 
     Asymmetric on purpose: a missing row flip or a misplaced origin moves the walls."""
-    g = OccupancyGrid(GridParams(resolution=0.1, max_range=10.0, no_return_range=0.0, tile_size=16))
+    g = OccupancyGrid(pp.grid(resolution=0.1, max_range=10.0, no_return_range=0.0, tile_size=16))
     angles = np.array([0.0, math.pi / 2, 0.05])
     ranges = np.array([2.0, 1.0, 2.0 / math.cos(0.05)])
     for _ in range(5):  # p_miss 0.4: four passes take a cell below free_thresh 0.196
@@ -281,7 +282,7 @@ def _longest_run(mask: np.ndarray) -> int:
 
 def room_grid(resolution: float) -> OccupancyGrid:
     """A round room 12 m across (walls at 6 m from the centre): a map about 12 m wide."""
-    g = OccupancyGrid(GridParams(resolution=resolution, max_range=10.0, no_return_range=0.0, tile_size=64))
+    g = OccupancyGrid(pp.grid(resolution=resolution, max_range=10.0, no_return_range=0.0, tile_size=64))
     ang = np.linspace(-math.pi, math.pi, 720, endpoint=False)
     for _ in range(4):
         g.integrate((0.0, 0.0, 0.0), np.full(ang.shape, 6.0), ang)

@@ -17,12 +17,13 @@ import math
 import numpy as np
 
 from algos import se2
-from algos.grid import GridParams, OccupancyGrid
+from algos.grid import OccupancyGrid
 from algos.odometry import LaserOdometry
 from runtime.pipeline2d import odometry_params
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.sim import SimSettings
 from runtime.sim.scenario import build_scenario
+from tests import product_params as pp
 
 
 def _laps(laps: int, stride: float = 0.25):
@@ -32,7 +33,7 @@ def _laps(laps: int, stride: float = 0.25):
     rng = np.random.default_rng(0)
     x0 = sc.pose_at(0.0)
     od = LaserOdometry(odometry_params(OdometrySettings()), initial_pose=x0)
-    grid = OccupancyGrid(GridParams(max_range=20.0))
+    grid = OccupancyGrid(pp.grid(max_range=20.0))
     sizes = []
     worst = 0.0
     n = int(round(lap / stride))

@@ -19,6 +19,7 @@ import pytest
 from algos.cloud_to_scan import CloudToScanParams
 from algos.decision import DriveDecision, Ramp
 from algos.icp import IcpParams
+from algos.grid import GridParams
 from algos.imu import ImuFilterParams
 from algos.obstacles import Hysteresis, ObstacleParams
 from algos.odometry import OdometryParams
@@ -26,10 +27,12 @@ from runtime.pipeline2d import icp_params, odometry_params
 from runtime.settings.convert import to_params
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
+from runtime.settings.mapping import MappingSettings
 from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import IcpSettings, OdometrySettings
 from runtime.tasks.decision import drive_decision
 from runtime.tasks.imu import params_from_settings
+from runtime.tasks.mapping.builder import grid_params
 from runtime.tasks.obstacles import cloud_params, params_from
 
 _OBSTACLE_TASK = {
@@ -61,6 +64,29 @@ class Pair:
 
 
 PAIRS = [
+    Pair(
+        MappingSettings,
+        GridParams,
+        grid_params,
+        names={"max_cells": "max_map_cells"},
+        settings_only={
+            "enabled": "builds the task",
+            "maps_dir": "the session's folders",
+            "gate_rotation_rate": "the mapper's RotationGate",
+            "scan_topic": "task wiring",
+            "imu_topic": "task wiring",
+            "min_travel": "the mapper's throttle",
+            "min_turn": "(same)",
+            "autostart": "the session state machine",
+            "on_start": "(same)",
+            "autosave_interval": "(same)",
+            "occupied_thresh": "the map file writer (Nav2 thresholds)",
+            "free_thresh": "(same)",
+            "save_png": "the map file writer",
+            "png_compression": "(same)",
+            "queue_depth": "the task's mailbox",
+        },
+    ),
     Pair(IcpSettings, IcpParams, lambda s: icp_params(OdometrySettings(icp=s))),
     Pair(
         OdometrySettings,
@@ -72,7 +98,6 @@ PAIRS = [
             "scan_device": "task wiring",
             "imu_topic": "task wiring",
             "publish_topic": "task wiring",
-            "deskewed_topic": "task wiring",
             "executor": "live task: worker thread",
             "max_scan_gap": "the pipeline resets its velocity model (runtime/pipeline2d.py)",
             "prior": "the pipeline chooses the first guess",

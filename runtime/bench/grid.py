@@ -28,7 +28,9 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from algos.grid import GridParams, OccupancyGrid
+from algos.grid import OccupancyGrid
+from runtime.settings.mapping import MappingSettings
+from runtime.tasks.mapping.builder import grid_params
 from runtime import mapsave
 from runtime.bench._common import check
 from runtime.commands.common import positive_float, positive_int
@@ -105,9 +107,9 @@ def _flatness(args: argparse.Namespace) -> Dict[str, Any]:
     for beams in (1440, 360):
         fov = 270.0 if beams == 1440 else 360.0
         angles = np.radians(np.linspace(-fov / 2, fov / 2, beams, endpoint=False))
-        small = OccupancyGrid(GridParams(resolution=res))
+        small = OccupancyGrid(grid_params(MappingSettings(resolution=res)))
         _grow(small, 20.0)
-        big = OccupancyGrid(GridParams(resolution=res))
+        big = OccupancyGrid(grid_params(MappingSettings(resolution=res)))
         _grow(big, args.size)
         walk = _walk(max(args.scans, 20))
         scans = [room_scan(lx, ly, yaw, angles) for lx, ly, yaw in walk]
@@ -171,7 +173,7 @@ async def _idle_probe(seconds: float) -> List[float]:
 
 def _save(args: argparse.Namespace) -> Dict[str, Any]:
     res = args.resolution
-    g = OccupancyGrid(GridParams(resolution=res))
+    g = OccupancyGrid(grid_params(MappingSettings(resolution=res)))
     _grow(g, args.size)
     b = g.observed_bounds()
     n = 3000  # a 300 s walk at 10 Hz

@@ -37,6 +37,8 @@ from typing import Any, Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from runtime.settings.mapping import MappingSettings
+from runtime.tasks.mapping.builder import grid_params
 from runtime.bench._common import check, machine
 from runtime.commands.common import positive_float, positive_int
 
@@ -91,7 +93,7 @@ def grid_scaling(sizes: List[float], scans: int, repeat: int, resolution: float,
         ranges.append(r)
     grids = []
     for size in sizes:
-        g = OccupancyGrid(GridParams(resolution=resolution))
+        g = OccupancyGrid(grid_params(MappingSettings(resolution=resolution)))
         _grow(g, size)
         grids.append(g)
     # Scans interleaved across the sizes one by one, so that noise from other work on the machine hits

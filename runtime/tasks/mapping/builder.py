@@ -20,6 +20,7 @@ import numpy as np
 from algos.grid import GridParams, OccupancyGrid
 from algos.scan_pose import RotationGate
 from runtime import mapsave
+from runtime.settings.convert import to_params
 from runtime.messages import ImuSample, LaserScan, RegisteredScan
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -31,18 +32,7 @@ Pose = Tuple[float, float, float]
 
 def grid_params(ms: "MappingSettings") -> GridParams:
     """The grid's parameters from the ``[mapping]`` table."""
-    return GridParams(
-        resolution=ms.resolution,
-        p_hit=ms.p_hit,
-        p_miss=ms.p_miss,
-        p_min=ms.p_min,
-        p_max=ms.p_max,
-        max_range=ms.max_range,
-        no_return_range=ms.no_return_range,
-        tile_size=ms.tile_size,
-        decay_time=ms.decay_time,
-        max_cells=ms.max_map_cells,
-    )
+    return to_params(ms, GridParams, names={"max_cells": "max_map_cells"})
 
 
 class Trajectory:
