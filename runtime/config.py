@@ -121,6 +121,8 @@ def expand_env(data: Any, prefix: str = "", env: Optional[Mapping[str, str]] = N
 
 def parse(data: Dict[str, Any], source: str = "<config>") -> ScoutConfig:
     """Validate a decoded TOML document. Collects every problem before raising."""
+    # Deferred: the registry imports every device module (and through them numpy and the codecs);
+    # the CLI's clients (`scout status`, `scout map ...`) load a config without needing any of them.
     from runtime import registry
 
     problems: List[str] = []

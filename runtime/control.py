@@ -201,6 +201,8 @@ def _with_id(reply: Dict[str, Any], rid: Any) -> Dict[str, Any]:
 
 def encode_reply(reply: Dict[str, Any]) -> bytes:
     """JSON line for a reply; structs and arrays become builtins, non-finite floats become null."""
+    # Deferred: runtime.wire pulls in numpy and every message type; only the server side encodes
+    # replies, and the CLI clients import this module for `request` alone.
     from runtime.wire import to_builtins
 
     try:
