@@ -500,11 +500,17 @@ def run_bench(mod: Any, args: Any) -> Dict[str, Any]:
     env: Dict[str, Any] = {"bench": mod.NAME, "budget": getattr(mod, "BUDGET", "")}
     try:
         figures = mod.run(args)
-        rows = list(mod.checks(figures)) if hasattr(mod, "checks") else []
+        ys = getattr(args, "yardstick", None)
+        # checks() may budget in CSM-aces units: it sees the run's yardstick beside the figures
+        seen = {**figures, "yardstick": ys} if ys and isinstance(figures, dict) else figures
+        rows = list(mod.checks(seen)) if hasattr(mod, "checks") else []
     except Exception as e:  # noqa: BLE001 - reported as the benchmark's verdict
         env.update(verdict=ERROR, checks=[], figures={}, error=f"{type(e).__name__}: {e}")
         return env
     env.update(verdict=overall(rows), checks=rows, figures=figures)
+    ys = getattr(args, "yardstick", None)
+    if ys:
+        env["yardstick"] = ys
     return env
 
 
@@ -527,5 +533,12 @@ def format_result(env: Dict[str, Any]) -> str:
         lines += [f"   {f:<{w[0]}}  {v:>{w[1]}}  {b:<{w[2]}}  {r}" for f, v, b, r in rows]
     if env.get("error"):
         lines.append(f"   error: {env['error']}")
+    ys = env.get("yardstick")
+    if ys and ys.get("unit_ms"):
+        u = float(ys["unit_ms"])
+        ms = [f"{c['figure']} {float(c['value']) / u:.3g}" for c in env.get("checks", [])
+              if c.get("unit") == "ms" and isinstance(c.get("value"), (int, float)) and math.isfinite(c["value"])]
+        lines.append(f"   yardstick: 1 unit = CSM {u:.4g} ms/match on aces (this machine x{ys.get('speed_vs_reference')} "
+                     "of the 0.22 ms reference)" + (f"; in units: {', '.join(ms)}" if ms else ""))
     lines.append(f"   => {env['verdict']}")
     return "\n".join(lines)

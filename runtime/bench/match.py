@@ -24,10 +24,11 @@ import math
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from runtime.bench import yardstick
 from runtime.bench._common import check, shared_data
 from runtime.commands.common import nonneg_int, positive_int
 
@@ -50,6 +51,19 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=positive_int, default=None, help="iteration cap (default: [odometry.icp] max_iterations)")
     p.add_argument("--limit", type=nonneg_int, default=0, help="match only the first N pairs (0 = all)")
     p.add_argument("--relations", metavar="FILE", default=None, help="relations to score the chained trajectory (default: next to the log)")
+
+
+def _csm_on_this_log(args: argparse.Namespace, log: Path, published: Optional[Dict[str, float]]) -> Tuple[Optional[float], str]:
+    """CSM's median ms per match on the same log, measured now when the yardstick's harness is
+    there (the ratio then holds whatever this machine's speed); else the published figure, said so."""
+    harness = yardstick.find_harness(getattr(args, "csm", None) or None)
+    if harness is not None:
+        limit = getattr(args, "limit", 0) or 0
+        live = yardstick.measure(harness, log, repeat=3, max_scans=limit + 1 if limit else 0)
+        return live["cpu_ms_per_match"], f"measured in this run ({harness})"
+    if published is not None:
+        return published["ms"], "published figure for another machine (no harness: see scout bench yardstick)"
+    return None, ""
 
 
 def _dataset(path: Path) -> str:
@@ -149,10 +163,12 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             "flaser_step": s.carmen.flaser_step,
         },
     }
-    if ref_csm is not None:
-        out["csm_ms"] = ref_csm["ms"]
-        out["ratio_to_csm"] = round(out["median_ms"] / ref_csm["ms"], 2)
-        out["within_2x_of_csm"] = bool(out["median_ms"] <= 2.0 * ref_csm["ms"])
+    csm_ms, source = _csm_on_this_log(args, log_path, ref_csm)
+    if csm_ms is not None:
+        out["csm_ms"] = csm_ms
+        out["csm_source"] = source
+        out["ratio_to_csm"] = round(out["median_ms"] / csm_ms, 2)
+        out["within_2x_of_csm"] = bool(out["median_ms"] <= 2.0 * csm_ms)
     rel_path: Optional[Path] = Path(args.relations) if getattr(args, "relations", None) else None
     if rel_path is None:
         cand = log_path.with_name(name + ".relations")
@@ -179,6 +195,9 @@ def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
     csm = fig.get("csm_ms")
     rows = [check(per, fig.get("median_ms"), "ms", limit=2.0 * csm, budget=f"<= 2 x CSM = {2.0 * csm:.4g} ms")
             if csm else check(per, fig.get("median_ms"), "ms")]
+    if csm:
+        rows.append(check(f"CSM per match, same log ({fig.get('csm_source', '')[:8]})", csm, "ms"))
+        rows.append(check("ratio to CSM (goal <= 1)", fig.get("ratio_to_csm"), "x"))
     rows.append(check("failed matches", fig.get("failed")))
     rel = fig.get("chained_relation_error")
     if rel:

@@ -40,6 +40,7 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
+from runtime.bench.yardstick import in_units
 from runtime.bench._common import check, machine, source_file, verdict
 from runtime.commands.common import nonneg_int, positive_float, positive_int
 
@@ -271,4 +272,19 @@ def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
         check("real-time factor (CPU time)", fig.get("rtf_cpu"), "x", limit=RTF_BUDGET, higher_is_better=True),
         check("real-time factor (wall time)", fig.get("rtf_wall"), "x"),
         check("CPU per scan, all stages", fig.get("cpu_ms_per_scan_total"), "ms"),
+        _units_row(fig),
     ]
+
+
+#: Issue 15: <= 18 CSM-aces units of CPU per scan (4.0 ms where CSM takes 0.22 ms: real time on an X3
+#: core with headroom); the goal is 9.
+UNITS_BUDGET = 18.0
+
+
+def _units_row(fig: Dict[str, Any]) -> Dict[str, Any]:
+    """The per-scan CPU in yardstick units: budgeted when ``scout bench`` measured the yardstick."""
+    ys = fig.get("yardstick")
+    units = in_units(fig.get("cpu_ms_per_scan_total"), ys)
+    if units is None:
+        return check("CPU per scan, CSM-aces units (no yardstick in this run)", None, "u")
+    return check("CPU per scan, CSM-aces units", units, "u", limit=UNITS_BUDGET)

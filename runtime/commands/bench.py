@@ -13,9 +13,11 @@ import argparse
 import json
 import os
 import sys
-from typing import Any, Dict, List
+import subprocess
+from typing import Any, Dict, List, Optional
 
 from runtime import registry
+from runtime.bench import yardstick
 from runtime.bench._common import ERROR, FAIL, NA, format_result, run_bench
 
 NAME = "bench"
@@ -35,6 +37,9 @@ def _flags(p: argparse.ArgumentParser, default: Any) -> None:
     p.add_argument("--json", action="store_true", default=default, help="print one JSON document instead of tables")
     p.add_argument("--strict", action="store_true", default=default,
                    help="exit 1 if any budget is missed (FAIL) or not measured (N/A), not only on errors")
+    p.add_argument("--csm", metavar="PATH", default=default,
+                   help="the C yardstick's harness (csm_bench from ../shared/anchors/csm/build.sh; default: "
+                        "$SCOUT_CSM, else $TMPDIR/csm/csm_bench): measured once per run, figures in its units too")
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -67,6 +72,21 @@ def format_list(benches: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _yardstick(args: argparse.Namespace, quiet: bool) -> Optional[Dict[str, Any]]:
+    """The CSM-aces unit for this run (None without the harness, said once on stderr)."""
+    try:
+        harness = yardstick.find_harness(getattr(args, "csm", None) or None)
+        if harness is None:
+            print(f"scout bench: no yardstick, figures in ms only ({yardstick.BUILD_HINT})", file=sys.stderr)
+            return None
+        if not quiet:
+            print(f"scout bench: yardstick ({harness}) ...", file=sys.stderr, flush=True)
+        return yardstick.measure_aces(harness)
+    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        print(f"scout bench: yardstick failed, figures in ms only: {e}", file=sys.stderr)
+        return None
+
+
 def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     benches = registry.bench_modules()
@@ -79,6 +99,7 @@ def main(args: argparse.Namespace) -> int:
         others = [n for n in sorted(benches) if n not in names]
         print(f"scout bench: running {len(names)} of {len(benches)}: {', '.join(names)} "
               f"(by name only: {', '.join(others) or 'none'}; see scout bench --list)", file=sys.stderr)
+    args.yardstick = _yardstick(args, quiet=as_json)
     results: Dict[str, Any] = {}
     for name in names:
         if not as_json:
