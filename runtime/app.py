@@ -19,11 +19,13 @@ from runtime import registry
 from runtime.bus import Bus
 from runtime.control import ControlServer
 from runtime.devices.base import DeviceContext
+from runtime.devices.contract import DeviceType
 from runtime.health import health_loop, snapshot, summary_line
 from runtime.loop import StallProbe, loop_name
 from runtime.sdnotify import Notifier, watchdog_interval
+from runtime.services import Services
 from runtime.settings.sections import ScoutConfig
-from runtime.supervisor import ORDER_DEVICE, ORDER_SERVICE, Supervisor, TaskSpec, TaskState
+from runtime.supervisor import ORDER_SERVICE, Supervisor, TaskSpec, TaskState
 
 log = logging.getLogger("scout.app")
 
@@ -60,6 +62,8 @@ class App:
         self.loop_name = "?"
         #: The simulated world/motion shared by emulator devices (runtime.sim.scenario.scenario_for).
         self.sim: Any = None
+        #: Typed services tasks offer to devices (runtime.services), e.g. ``imu_estimate``.
+        self.services = Services()
         self._built = False
         self.control.register("status", self._cmd_status)
         self.control.register("shutdown", self._cmd_shutdown)
@@ -138,12 +142,11 @@ class App:
         return "stopping"
 
 
-def _device_spec(mod: Any, ctx: DeviceContext) -> TaskSpec:
-    shutdown = getattr(mod, "shutdown", None)
+def _device_spec(dt: DeviceType, ctx: DeviceContext) -> TaskSpec:
     return TaskSpec(
         name=f"device:{ctx.name}",
-        run=lambda st: mod.run(ctx),
-        order=getattr(mod, "ORDER", ORDER_DEVICE),
-        on_shutdown=(lambda: shutdown(ctx)) if shutdown is not None else None,
-        chain=bool(getattr(mod, "CHAIN", False)),
+        run=lambda st: dt.run(ctx),
+        order=dt.order,
+        on_shutdown=(lambda: dt.shutdown(ctx)) if dt.has_shutdown else None,
+        chain=dt.chain,
     )

@@ -1,10 +1,8 @@
 """Where device types, tasks, CLI commands and benchmarks are found, without importing any by name.
 
-* **Devices.** Each module in :mod:`runtime.devices` (except ``base``) provides one device type:
-  ``TYPE`` (the config ``type`` string, also the ``tag`` of its config struct), ``Config`` (a
-  :class:`runtime.settings.base.DeviceConfig` subclass), ``async def run(ctx)`` (the device's
-  supervised coroutine) and optionally ``decode(args) -> int`` for ``scout decode``. Module files may
-  provide several types through a ``TYPES`` dict ``{type: namespace}`` instead.
+* **Devices.** Every concrete :class:`runtime.devices.contract.DeviceType` subclass defined in a
+  module under :mod:`runtime.devices` (packages are walked recursively) is one device type; the
+  registry instantiates it once and validates the contract (:func:`runtime.devices.contract.validate`).
 * **Tasks.** Each module in :mod:`runtime.tasks` has ``build(app) -> list[TaskSpec]``.
 * **Commands.** Each module in :mod:`runtime.commands` has ``NAME``, ``HELP`` and
   ``register(parser)`` (adds arguments and sets ``func``).
@@ -16,10 +14,13 @@ Discovery walks the package folders, so a new module is picked up without editin
 from __future__ import annotations
 
 import importlib
+import inspect
 import pkgutil
 import types
 from functools import lru_cache
-from typing import Any, Dict, List
+from typing import Dict, List
+
+from runtime.devices.contract import DeviceType, validate_table
 
 _SKIP = {"base", "common"}
 
@@ -34,17 +35,38 @@ def _modules(package: str) -> List[types.ModuleType]:
     return out
 
 
+def _walk(package: str) -> None:
+    """Import every module under ``package`` so that its DeviceType subclasses exist."""
+    pkg = importlib.import_module(package)
+    for info in pkgutil.walk_packages(pkg.__path__, prefix=f"{package}."):
+        if info.name.rsplit(".", 1)[-1].startswith("_"):
+            continue
+        importlib.import_module(info.name)
+
+
+def _concrete(cls: type) -> List[type]:
+    out = []
+    for sub in cls.__subclasses__():
+        if not inspect.isabstract(sub) and sub.__dict__.get("name"):
+            out.append(sub)
+        out += _concrete(sub)
+    return out
+
+
 @lru_cache(maxsize=None)
-def _device_table() -> Dict[str, Any]:
-    table: Dict[str, Any] = {}
-    for mod in _modules("runtime.devices"):
-        entries = getattr(mod, "TYPES", None)
-        if entries is None and hasattr(mod, "TYPE"):
-            entries = {mod.TYPE: mod}
-        for name, entry in (entries or {}).items():
-            if name in table:
-                raise RuntimeError(f"device type {name!r} defined twice ({mod.__name__})")
-            table[name] = entry
+def _device_table() -> Dict[str, DeviceType]:
+    _walk("runtime.devices")
+    table: Dict[str, DeviceType] = {}
+    for cls in _concrete(DeviceType):
+        if not cls.__module__.startswith("runtime.devices."):
+            continue  # e.g. a test's own subclass
+        dt = cls()
+        if dt.name in table:
+            raise RuntimeError(f"device type {dt.name!r} defined twice ({cls.__module__}, {type(table[dt.name]).__module__})")
+        table[dt.name] = dt
+    problems = validate_table(table)
+    if problems:
+        raise RuntimeError("device contract: " + "; ".join(problems))
     return table
 
 
@@ -53,8 +75,8 @@ def device_types() -> List[str]:
     return sorted(_device_table())
 
 
-def device(type_name: str) -> Any:
-    """The namespace (module) of one device type: ``Config``, ``run`` and maybe ``decode``."""
+def device(type_name: str) -> DeviceType:
+    """The :class:`DeviceType` of one config ``type``."""
     try:
         return _device_table()[type_name]
     except KeyError:

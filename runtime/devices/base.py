@@ -9,16 +9,38 @@ by the supervisor means a bug, not a cable.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
-from typing import TYPE_CHECKING, Any, Awaitable, Callable, Dict, Optional
+from typing import TYPE_CHECKING, Any, Awaitable, Callable, Dict, Optional, Protocol
 
 from runtime.messages import DeviceState, DeviceStatus, RawInput
+from runtime.services import Services
 from runtime.stats import RateMeter
 
-if TYPE_CHECKING:  # pragma: no cover
-    from runtime.app import App
+if TYPE_CHECKING:  # pragma: no cover - annotations only; none of these imports runtime.app
+    from runtime.bus import Bus
+    from runtime.control import ControlServer
+    from runtime.loop import StallProbe
     from runtime.settings.base import DeviceConfig
+    from runtime.settings.sections import ScoutConfig
+    from runtime.supervisor import Supervisor
+
+
+class DeviceHost(Protocol):
+    """The part of :class:`runtime.app.App` devices use. A Protocol, so this module (which the App
+    imports) does not import the App back: the App satisfies it structurally."""
+
+    cfg: "ScoutConfig"
+    bus: "Bus"
+    control: "ControlServer"
+    services: Services
+    status_providers: Dict[str, Callable[[], Any]]
+    stall: "StallProbe"
+    supervisor: "Supervisor"
+    stopping: asyncio.Event
+    sim: Any
+    clock: Callable[[], float]
 
 
 class DeviceHealth:
@@ -100,7 +122,7 @@ class DeviceHealth:
 class DeviceContext:
     """Everything a device's ``run(ctx)`` may use. Devices publish through :meth:`publish`."""
 
-    def __init__(self, app: "App", name: str, config: "DeviceConfig") -> None:
+    def __init__(self, app: DeviceHost, name: str, config: "DeviceConfig") -> None:
         self.app = app
         self.name = name
         self.config = config

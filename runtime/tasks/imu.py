@@ -32,7 +32,7 @@ if TYPE_CHECKING:  # pragma: no cover
 TOPIC_IN = "imu"
 TOPIC_OUT = "imu.corrected"
 #: Device types whose samples this task processes (their configs carry ``mounting_rpy``).
-IMU_DEVICE_TYPES = ("wt61c", "wit-i2c", "wt61c-emulator")
+IMU_DEVICE_TYPES = ("wt61c", "wit-i2c", "wt61c-emulator", "wit-i2c-emulator")
 
 _STATES: "weakref.WeakKeyDictionary[Any, ImuState]" = weakref.WeakKeyDictionary()
 
@@ -224,6 +224,7 @@ def build(app: "App") -> List[TaskSpec]:
         return []
     state = ImuState(app)
     _STATES[app] = state
+    app.services.imu_estimate = state  # what the IMU devices' calibration commands ask
     app.status_providers["imu"] = state.status
     app.summary_providers["imu"] = state.summary
     if "imu.status" not in app.control.handlers:

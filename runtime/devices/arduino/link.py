@@ -32,66 +32,22 @@ import asyncio
 import atexit
 import logging
 import math
-import os
 import sys
-import tempfile
 import time
-import types
 import weakref
-from typing import TYPE_CHECKING, Annotated, Any, Dict, List, Literal, Optional
+from typing import Any, Dict, List, Optional
 
 from drivers import arduino as codec
 from drivers.serial_link import SerialLink
 from runtime.aio import wait_event
+from runtime.devices.base import DeviceContext
 from runtime.messages import DriveCommand
-from runtime.settings.base import DeviceConfig, doc
 from runtime.stats import Window
 from runtime.supervisor import ORDER_MOTOR
 
-if TYPE_CHECKING:  # pragma: no cover
-    from runtime.devices.base import DeviceContext
+from .config import ArduinoConfig
 
 log = logging.getLogger("scout.motor")
-
-
-class ArduinoConfig(DeviceConfig, frozen=True, kw_only=True, tag="arduino"):
-    """``[devices.<name>] type = "arduino"``: the motor controller on a serial port."""
-
-    port: Annotated[str, doc("serial device path (udev symlink recommended)", min_length=1)] = "/dev/scout-arduino"
-    baud: Annotated[int, doc("serial speed (the firmware uses 115200)", "baud", gt=0)] = 115200
-    heartbeat_period: Annotated[
-        float, doc("HEARTBEAT period while nothing changes; refused above 0.5 (watchdog is 1 s)", "s", gt=0, le=0.5)
-    ] = 0.25
-    boot_wait: Annotated[
-        float, doc("after opening the port, how long to wait for the boot banner before probing", "s", ge=0, le=30)
-    ] = 2.5
-    reply_timeout: Annotated[
-        float, doc("no reply for this long while we keep writing: the link is reopened", "s", gt=0, le=60)
-    ] = 3.0
-    backoff_initial: Annotated[float, doc("first delay before reopening a lost port", "s", gt=0)] = 0.2
-    backoff_max: Annotated[float, doc("longest delay between reopen attempts", "s", gt=0)] = 5.0
-    max_line: Annotated[int, doc("longest reply line accepted; longer ones are dropped", "bytes", ge=16, le=4096)] = 128
-    stale_after: Annotated[
-        float, doc("no reply for this long shows the device as stale", "s", gt=0)
-    ] = 1.0
-
-    def check(self) -> List[str]:
-        out = []
-        if self.backoff_max < self.backoff_initial:
-            out.append("backoff_max: must be >= backoff_initial")
-        if self.reply_timeout <= self.heartbeat_period:
-            out.append("reply_timeout: must be > heartbeat_period")
-        return out
-
-
-class ArduinoEmulatorConfig(ArduinoConfig, frozen=True, kw_only=True, tag="arduino-emulator"):
-    """``type = "arduino-emulator"``: the firmware twin on a pty plus the real link on its slave."""
-
-    port: Annotated[str, doc("path of the pty symlink to create (empty = a private temp path)")] = ""
-    boot_delay: Annotated[float, doc("emulated bootloader time after power-on", "s", ge=0, le=10)] = 0.5
-    watchdog: Annotated[float, doc("emulated firmware watchdog", "s", gt=0, le=10)] = 1.0
-    rc_mode: Annotated[Literal["computer", "rc"], doc("emulated RC channel-5 position at power-on")] = "computer"
-
 
 # -- process-wide last resort ------------------------------------------------------------------------
 
@@ -111,7 +67,7 @@ atexit.register(_atexit_stop)
 class MotorLink:
     """One Arduino link: serial transport + reply parser + policy + the alive gate."""
 
-    def __init__(self, ctx: "DeviceContext", port: Optional[str] = None) -> None:
+    def __init__(self, ctx: DeviceContext, port: Optional[str] = None) -> None:
         self.ctx = ctx
         self.cfg: ArduinoConfig = ctx.config  # type: ignore[assignment]
         self.app = ctx.app
@@ -370,7 +326,7 @@ class ReplyFeeder:
     """The device's input path (recording/replay contract): raw tap, reply parser, health. Live and
     replay run the same code; only the live link acts on the events it returns."""
 
-    def __init__(self, ctx: "DeviceContext") -> None:
+    def __init__(self, ctx: DeviceContext) -> None:
         self.ctx = ctx
         self.parser = codec.ReplyParser(getattr(ctx.config, "max_line", codec.DEFAULT_MAX_LINE))
 
@@ -384,162 +340,11 @@ class ReplyFeeder:
         return evs
 
 
-def feeder(ctx: "DeviceContext") -> ReplyFeeder:
+def feeder(ctx: DeviceContext) -> ReplyFeeder:
     return ReplyFeeder(ctx)
 
 
 _LINKS: "weakref.WeakKeyDictionary[Any, MotorLink]" = weakref.WeakKeyDictionary()
 
-
-async def _run_arduino(ctx: "DeviceContext") -> None:
-    link = MotorLink(ctx)
-    _LINKS[ctx] = link
-    await link.run()
-
-
-async def _shutdown(ctx: "DeviceContext") -> None:
-    link = _LINKS.get(ctx)
-    if link is not None:
-        await link.shutdown()
-
-
-async def _run_emulator(ctx: "DeviceContext") -> None:
-    """Start the firmware twin on a pty, then the real link on the pty's path."""
-    from runtime.emulators.arduino import ArduinoEmulator, Firmware
-
-    cfg: ArduinoEmulatorConfig = ctx.config  # type: ignore[assignment]
-    tmpdir = None
-    path = cfg.port
-    if not path:
-        tmpdir = tempfile.mkdtemp(prefix="scout-arduino-")
-        path = os.path.join(tmpdir, "tty")
-    emu = ArduinoEmulator(path, Firmware(boot_delay=cfg.boot_delay, watchdog=cfg.watchdog, mode=cfg.rc_mode))
-    emu.start()
-    ctx.app.status_providers[f"emulator.{ctx.name}"] = lambda: {
-        "path": emu.path,
-        "motor": {"action": emu.firmware.action, "speed": emu.firmware.speed},
-        "mode": emu.firmware.mode,
-        "boots": emu.firmware.boots,
-        "watchdog_stops": emu.firmware.watchdog_stops,
-        "lines_received": len(emu.firmware.received),
-        "malformed": len(emu.firmware.malformed),
-    }
-    _EMULATORS[ctx] = emu
-    try:
-        link = MotorLink(ctx, port=emu.path)
-        _LINKS[ctx] = link
-        await link.run()
-    finally:
-        emu.stop()
-        if tmpdir is not None:
-            try:
-                os.rmdir(tmpdir)
-            except OSError:
-                pass
-
-
-_EMULATORS: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
-
-
-def emulator_for(ctx: "DeviceContext") -> Any:
-    """The running emulator of an ``arduino-emulator`` device (tests, demo)."""
-    return _EMULATORS.get(ctx)
-
-
-def link_for(ctx: "DeviceContext") -> Optional[MotorLink]:
+def link_for(ctx: DeviceContext) -> Optional[MotorLink]:
     return _LINKS.get(ctx)
-
-
-# -- scout decode arduino -----------------------------------------------------------------------------
-
-
-def add_decode_args(p: Any) -> None:
-    p.add_argument(
-        "--direction",
-        choices=("device", "host"),
-        default="device",
-        help="device: replies from the Arduino (default); host: commands written to it",
-    )
-    p.add_argument("--max-line", type=int, default=codec.DEFAULT_MAX_LINE, help="reply line cap (bytes)")
-
-
-def decode(args: Any) -> int:
-    """``scout decode arduino FILE``: one JSON object per reply event (or per host command)."""
-    import json
-
-    try:
-        with open(args.input, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        print(f"scout decode arduino: {e}", file=sys.stderr)
-        return 1
-    if getattr(args, "direction", "device") == "host":
-        good = bad = 0
-        for raw in data.split(b"\n"):
-            line = raw.strip(b" \t\r")
-            if not line:
-                continue
-            cmd = codec.parse_command_line(line)
-            if cmd is None:
-                bad += 1
-                print(json.dumps({"malformed": line.decode("ascii", "backslashreplace")}))
-            else:
-                good += 1
-                print(json.dumps({"op": cmd.op, "value": cmd.value}))
-        print(f"commands: {good} well-formed, {bad} malformed", file=sys.stderr)
-        return 0
-    events, counters = codec.decode_stream(data, 0.0, args.max_line)
-    for ev in events:
-        obj: Dict[str, Any] = {"event": type(ev).__name__, "text": ev.text}
-        for k in ("op", "value", "mode", "ignored"):
-            if hasattr(ev, k):
-                obj[k] = getattr(ev, k)
-        print(json.dumps(obj))
-    print(
-        "lines: {rx_lines}, unknown: {rx_unknown}, junk: {rx_junk}, overlong (dropped): {rx_overlong}, "
-        "bytes: {rx_bytes}".format(**counters),
-        file=sys.stderr,
-    )
-    return 0
-
-
-def bench_decode() -> Dict[str, Any]:
-    """Reply-parser throughput (lines/s on one core) for ``scout bench decode``."""
-    lines = (b"Heartbeat OK\r\n" * 6 + b"Forward, Speed: 150\r\nMotor Stopped\r\n") * 512
-    p = codec.ReplyParser()
-    n_lines = lines.count(b"\n")
-    reps = 5
-    best = math.inf
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for i in range(0, len(lines), 64):
-            p.feed(lines[i : i + 64], 0.0)
-            p.events()
-        best = min(best, time.perf_counter() - t0)
-    rate = n_lines / best
-    # At 115200 baud 8N1 the line carries 11520 bytes/s; a ~15-byte reply line -> ~770 lines/s.
-    return {"lines_per_s": round(rate), "multiple_of_line_rate": round(rate / (11520 / 15.0), 1)}
-
-
-TYPES = {
-    "arduino": types.SimpleNamespace(
-        Config=ArduinoConfig,
-        run=_run_arduino,
-        shutdown=_shutdown,
-        ORDER=ORDER_MOTOR,
-        CHAIN=True,
-        decode=decode,
-        add_decode_args=add_decode_args,
-        DECODE_HELP="decode Arduino motor-controller replies (or, with --direction host, commands)",
-        bench_decode=bench_decode,
-        feeder=feeder,
-    ),
-    "arduino-emulator": types.SimpleNamespace(
-        Config=ArduinoEmulatorConfig,
-        run=_run_emulator,
-        shutdown=_shutdown,
-        ORDER=ORDER_MOTOR,
-        CHAIN=True,
-        feeder=feeder,
-    ),
-}
