@@ -103,7 +103,7 @@ def parse(data: Dict[str, Any], source: str = "<config>") -> ScoutConfig:
             )
             continue
         try:
-            config_type = registry.device(typ).Config
+            config_type = registry.device(typ).config
         except ImportError as e:  # a device module that cannot be imported on this system
             problems.append(f"{path}.type: device type {typ!r} is unavailable here: {e}")
             continue

@@ -96,7 +96,7 @@ def reference() -> str:
             cls = type(default)
             lines += _table(f"[{f.name}]", cls, cls.__doc__ or "")
     for t in registry.device_types():
-        cls = registry.device(t).Config
+        cls = registry.device(t).config
         lines += _table(f'[devices.<name>] type = "{t}"', cls, cls.__doc__ or "")
     return "\n".join(lines).rstrip() + "\n"
 

@@ -48,11 +48,7 @@ def _feeder_for(app: Any, name: str) -> Optional[Callable[[bytes, float, str], N
     ctx = app.devices.get(name)
     if ctx is None:
         return None
-    ns = registry.device(ctx.config.type_name)
-    fn = getattr(ns, "feeder", None)
-    if fn is None:
-        return None
-    return fn(ctx)
+    return registry.device(ctx.config.type_name).feeder(ctx)
 
 
 def recording_records(path: Path) -> Tuple[Iterator[Record], Any]:

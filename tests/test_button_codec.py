@@ -9,15 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from runtime.devices.button import (
-    EV_KEY,
-    EV_SYN,
-    Feedback,
-    InputEventDecoder,
-    PressClassifier,
-    native_event_size,
-    parse_sysfs_value,
-)
+from drivers.button import EV_KEY, EV_SYN, InputEventDecoder, key_levels, native_event_size, parse_sysfs_value
+from drivers.codec import Codec
+from runtime.devices.button.press import Feedback, PressClassifier
 
 REC64 = struct.Struct("=qqHHi")
 REC32 = struct.Struct("=iiHHi")
@@ -42,7 +36,7 @@ def test_decode_press_release_and_filters(rec, size):
         + key(rec, 101, 500000, 256, 0)
     )
     dec = InputEventDecoder(size)
-    assert dec.key_levels(data, 256) == [(100.25, True), (101.5, False)]
+    assert key_levels(dec.feed(data, 0.0), 256) == [(100.25, True), (101.5, False)]
     assert dec.events == 8
 
 
@@ -51,9 +45,9 @@ def test_records_split_across_reads_are_kept():
     dec = InputEventDecoder(24)
     out = []
     for i in range(0, len(data), 7):
-        out += dec.key_levels(data[i : i + 7], 256)
+        out += key_levels(dec.feed(data[i : i + 7], 0.0), 256)
     assert out == [(5.0, True), (6.0, False)]
-    assert len(dec._buf) == 0
+    assert dec.pending == 0
 
 
 def test_a_fake_device_file(tmp_path):
@@ -67,7 +61,7 @@ def test_a_fake_device_file(tmp_path):
             chunk = f.read(50)
             if not chunk:
                 break
-            got += dec.key_levels(chunk, 256)
+            got += key_levels(dec.feed(chunk, 0.0), 256)
     assert got == [(1000.0 + k, k % 2 == 0) for k in range(6)]
 
 
@@ -82,10 +76,10 @@ def test_decoder_never_crashes_and_keeps_framing(data, cuts):
     dec = InputEventDecoder(24)
     n, pos = 0, 0
     for c in cuts + [len(data)]:
-        n += len(dec.feed(data[pos : pos + c]))
+        n += len(dec.feed(data[pos : pos + c], 0.0))
         pos += c
-    n += len(dec.feed(data[pos:]))
-    assert n == len(data) // 24 and len(dec._buf) == len(data) % 24
+    n += len(dec.feed(data[pos:], 0.0))
+    assert n == len(data) // 24 and dec.pending == len(data) % 24
 
 
 def test_sysfs_values():
@@ -196,3 +190,9 @@ def test_buzzer_patterns():
     f.on_event("long", 5.0)
     assert f.buzzer(5.01) and not f.buzzer(5.05)
     assert not f.busy(6.0)
+
+
+def test_input_event_decoder_is_a_codec():
+    dec = InputEventDecoder(24)
+    assert isinstance(dec, Codec)
+    assert dec.counters() == {"events": 0, "pending_bytes": 0}

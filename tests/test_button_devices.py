@@ -14,7 +14,9 @@ from typing import Any, Dict, List
 import pytest
 
 from runtime import config
-from runtime.devices import button as btn
+from drivers import button as btn_codec
+from runtime.devices.button import button as btn
+from runtime.devices.button import gpio as btn_gpio
 from tests.conftest import run_async
 from tests.test_mapping_session import with_app
 
@@ -55,8 +57,8 @@ def test_evdev_short_and_long_press(tmp_path):
 
     def key(value: int, code: int = 256) -> None:
         now = time.time()
-        os.write(wfd, REC.pack(int(now), int(now % 1 * 1e6), btn.EV_KEY, code, value)
-                 + REC.pack(int(now), 0, btn.EV_SYN, 0, 0))
+        os.write(wfd, REC.pack(int(now), int(now % 1 * 1e6), btn_codec.EV_KEY, code, value)
+                 + REC.pack(int(now), 0, btn_codec.EV_SYN, 0, 0))
 
     async def script(app):
         await wait_for(lambda: health(app).state == "connected", what="button connected")
@@ -234,7 +236,7 @@ def test_pcf8574_button_led_and_bus_errors(tmp_path, monkeypatch):
         buses.append(b)
         return b
 
-    monkeypatch.setattr(btn, "_open_smbus", open_bus)
+    monkeypatch.setattr(btn_gpio, "open_smbus", open_bus)
 
     async def script(app):
         await wait_for(lambda: health(app).state == "connected", what="connected")
@@ -287,9 +289,9 @@ def test_feeder_without_a_loop_lists_actions(tmp_path):
 
     ctx = Ctx()
     feed = btn.feeder(ctx)
-    rec = REC.pack(1, 0, btn.EV_KEY, 256, 1) + REC.pack(1, 0, btn.EV_SYN, 0, 0)
+    rec = REC.pack(1, 0, btn_codec.EV_KEY, 256, 1) + REC.pack(1, 0, btn_codec.EV_SYN, 0, 0)
     feed(rec, 10.0, "")
-    rel = REC.pack(1, 0, btn.EV_KEY, 256, 0)
+    rel = REC.pack(1, 0, btn_codec.EV_KEY, 256, 0)
     feed(rel[:10], 10.2, "")
     feed(rel[10:], 10.2, "")
     ctx.button.handle(ctx.button.classifier.poll(10.5), 10.5)

@@ -32,7 +32,7 @@ from runtime import config
 from runtime.app import App
 from runtime.bench._common import private_loopback, real_device_tables
 from runtime.bench._twins import Twins
-from runtime.devices import wt61c as wtdev
+from runtime.devices.wt61c.serial import SerialImu
 from runtime.devices.base import DeviceContext
 from runtime.emulators.lakibeam import LakibeamEmulator, StaticPose
 from runtime.emulators.pty import PtyPort
@@ -76,7 +76,7 @@ def test_wt61c_silence_turns_stale_within_stale_after_then_connected(run_dir: Pa
                                               "autobaud_after": 5.0}})
         app = App(cfg)
         ctx = DeviceContext(app, "imu", cfg.devices["imu"])
-        imu = wtdev.SerialImu(ctx, ctx.config)
+        imu = SerialImu(ctx, ctx.config)
         tasks = [asyncio.ensure_future(emu.run()), asyncio.ensure_future(imu.run())]
         out: Dict[str, Any] = {}
         try:
@@ -271,7 +271,7 @@ def test_lakibeam_sensor_clock_step_keeps_scans_on_the_host_clock(step_us: int) 
 def _mid360_offset(app: App) -> float:
     """The Mid-360 driver's current host-clock offset estimate (host = sensor + offset) for the point
     stream's time base: what frame stamps are made of, read to tell its own settling from bunching."""
-    from runtime.devices import livox as livox_dev
+    from runtime.devices.livox import device as livox_dev
 
     dec = livox_dev._LIVE[app.devices["mid360"]].pipe.decoder
     return dec._clocks[dec.time_type].offset
@@ -477,7 +477,7 @@ def test_livox_frames_keep_their_clock_mapping_across_a_sensor_clock_step(step_s
 
 
 def test_evdev_button_unplugged_while_running_then_replugged(tmp_path: Path) -> None:
-    from runtime.devices import button as btn
+    from drivers import button as btn
     from tests.test_mapping_session import with_app
 
     rec = struct.Struct("=qqHHi")

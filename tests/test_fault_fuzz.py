@@ -249,7 +249,7 @@ def test_arduino_command_parser_is_strict_and_total(line: bytes) -> None:
 @FUZZ
 @given(st.binary(max_size=16))
 def test_sysfs_value_parser_is_total(data: bytes) -> None:
-    from runtime.devices.button import parse_sysfs_value
+    from drivers.button import parse_sysfs_value
 
     v = parse_sysfs_value(data)
     assert v in (True, False, None)

@@ -176,7 +176,7 @@ def test_transport_rejects_bad_arguments() -> None:
 def test_wit_i2c_device_publishes_and_goes_stale(run_dir) -> None:
     from runtime import config as config_mod
     from runtime.app import App
-    from runtime.devices import wt61c as devmod
+    from runtime.devices.wt61c import i2c as devmod
     from runtime.devices.base import DeviceContext
 
     async def main() -> None:

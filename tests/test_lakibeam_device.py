@@ -22,7 +22,9 @@ import pytest
 from drivers import lakibeam as lk
 from runtime import config
 from runtime.app import App
-from runtime.devices import lakibeam as dev
+from runtime.devices.lakibeam import decode as dev_decode
+from runtime.devices.lakibeam import device as dev
+from runtime.devices.lakibeam import twin as dev_twin
 from runtime.devices.base import DeviceContext
 from runtime.emulators.lakibeam import LakibeamEmulator, StaticPose
 from runtime.messages import LaserScan, MappingEvent
@@ -78,9 +80,9 @@ def test_full_rate_30hz_01deg_without_unexplained_drops(run_dir: Path) -> None:
 
     async def during(app: App) -> None:
         ctx = app.devices["lidar"]
-        if "emu" not in holder and time.monotonic() - t0 > 2.5 and ctx in dev._TWINS:
+        if "emu" not in holder and time.monotonic() - t0 > 2.5 and ctx in dev_twin._TWINS:
             holder["state"] = ctx.health.state
-            holder["emu"] = emu = dev._TWINS[ctx][0]
+            holder["emu"] = emu = dev_twin._TWINS[ctx][0]
             await emu.stop()  # stop the twin, let the last datagrams land, then count both ends
             holder["sent"] = emu.stats()["sent"]
 
@@ -217,8 +219,8 @@ def test_laser_off_when_mapping_stops_and_silence_is_diagnosed(run_dir: Path) ->
         if t - seen["t0"] > 0.5 and "stopped" not in seen:
             seen["stopped"] = t
             app.bus.publish("mapping", MappingEvent(stamp=t, recv=t, event="stopped", state="idle"))
-        if ctx in dev._TWINS:
-            seen["fake"] = dev._TWINS[ctx][1]
+        if ctx in dev_twin._TWINS:
+            seen["fake"] = dev_twin._TWINS[ctx][1]
         seen.setdefault("details", []).append(ctx.health.detail)
 
     app, got, status = run_async(run_app(cfg, 3.0, during=during))
@@ -283,11 +285,11 @@ def _offline_packets(n: int = 60, res: float = 0.25) -> List[bytes]:
 def _decode(path: Path, *extra: str) -> Tuple[int, List[Dict[str, Any]], str]:
     p = argparse.ArgumentParser()
     p.add_argument("input")
-    dev.add_decode_args(p)
+    dev_decode.add_decode_args(p)
     args = p.parse_args([str(path), *extra])
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
-        rc = dev.decode(args)
+        rc = dev_decode.decode(args)
     lines = [json.loads(x) for x in out.getvalue().splitlines()]
     return rc, lines, err.getvalue()
 
@@ -342,7 +344,7 @@ def test_scout_decode_cli(tmp_path: Path) -> None:
 
 
 def test_bench_decode_reports_throughput() -> None:
-    res = dev.bench_decode()
+    res = dev_decode.bench_decode()
     assert res["line_rate_packets_per_s"] == 562.5 and res["packets_per_s"] > 0 and res["scans"] >= 55
     # the figure is rounded to 2 decimals: on a slow (loaded) machine a small multiple is off by up to 0.005
     assert res["multiple_of_line_rate"] == pytest.approx(res["packets_per_s"] / 562.5, abs=0.005 + 1e-9)

@@ -21,7 +21,10 @@ from drivers import livox as wire
 from drivers import livox_control as lc
 from runtime import config
 from runtime.app import App
-from runtime.devices import livox as dev
+from runtime.devices.livox import decode as dev_decode
+from runtime.devices.livox import device as dev
+from runtime.devices.livox import ports as dev_ports
+from runtime.devices.livox import twin as dev_twin
 from runtime.emulators import livox as emu
 from runtime.messages import ImuSample, PointCloud
 from tests.conftest import REPO, run_async
@@ -102,8 +105,8 @@ async def run_app(
             got[t] += s.drain()
         for name in app.devices:
             ctx = app.devices[name]
-            if ctx in dev._TWINS:
-                seen.setdefault("twins", {})[name] = dev._TWINS[ctx]
+            if ctx in dev_twin._TWINS:
+                seen.setdefault("twins", {})[name] = dev_twin._TWINS[ctx]
         if during is not None:
             await during(app, seen)
         if until is not None:
@@ -293,7 +296,7 @@ def test_a_twin_streams_only_while_its_route_on_the_shared_ports_exists(run_dir,
     seen: List[Tuple[str, str, bool]] = []
 
     def routed(ip: str) -> bool:
-        muxes = [m for m in dev._MUXES.values() if m.key[1] in (ports["port"], ports["imu_port"])]
+        muxes = [m for m in dev_ports._MUXES.values() if m.key[1] in (ports["port"], ports["imu_port"])]
         return len(muxes) == 2 and all(ip in m.routes for m in muxes)
 
     start, stop = emu.LivoxEmulator.start, emu.LivoxEmulator.stop
@@ -493,7 +496,7 @@ def test_decode_missing_file_is_a_clean_error(tmp_path, capsys):
 
 
 def test_bench_decode_reports_line_rate_multiple():
-    r = dev.bench_decode()
+    r = dev_decode.bench_decode()
     assert set(r) >= {"type1", "type2", "type3", "line_rate_multiple"}
     assert r["type1"]["points_per_s"] == pytest.approx(r["type1"]["packets_per_s"] * 96, rel=0.01)
     print(json.dumps(r))

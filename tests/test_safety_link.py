@@ -15,7 +15,8 @@ import pytest
 
 from runtime import config
 from runtime.app import App
-from runtime.devices import arduino as dev
+from runtime.devices.arduino import link as dev
+from runtime.devices.arduino import twin as dev_twin
 from runtime.emulators.arduino import ArduinoEmulator, Firmware
 from runtime.supervisor import TaskSpec
 from tests.conftest import run_async
@@ -324,8 +325,8 @@ def test_arduino_emulator_device_type(tmp_path: Path) -> None:
         run = asyncio.ensure_future(app.run())
         lidar = FakeLidar(app)
         try:
-            assert await wait_for(lambda: "motor" in app.devices and dev.emulator_for(app.devices["motor"]) is not None)
-            emu = dev.emulator_for(app.devices["motor"])
+            assert await wait_for(lambda: "motor" in app.devices and dev_twin.emulator_for(app.devices["motor"]) is not None)
+            emu = dev_twin.emulator_for(app.devices["motor"])
             lidar.start()
             assert await wait_for(lambda: emu.firmware.speed == 150, 5.0)
             st = app.status()

@@ -41,7 +41,7 @@ def _documented_structs():
     for f in msgspec.structs.fields(ScoutConfig):
         if isinstance(f.default, msgspec.Struct):
             out.append(type(f.default))
-    out += [registry.device(t).Config for t in registry.device_types()]
+    out += [registry.device(t).config for t in registry.device_types()]
     return out
 
 

@@ -21,7 +21,7 @@ from drivers import wt61c as codec
 from runtime import config as config_mod
 from runtime.app import App
 from runtime.control import CommandError
-from runtime.devices import wt61c as devmod
+from runtime.devices.wt61c import serial as devmod
 from runtime.devices.base import DeviceContext
 from runtime.emulators.pty import PtyPort
 from runtime.emulators.wt61c import Corruption, ScriptedMotion, SensorModel, Wt61cEmulator

@@ -1,6 +1,6 @@
 """``scout bench decode``: each codec's throughput on one core, as a multiple of its sensor's line rate.
 
-Each device module that has a codec provides ``bench_decode() -> dict`` (messages/s on one core and
+Each device type that has a codec implements ``bench_decode() -> dict`` (messages/s on one core and
 the multiple of the line rate it must sustain); this benchmark collects them.
 """
 
@@ -17,17 +17,16 @@ BUDGET = "Lakibeam >= 20x its 30 Hz/0.1 deg packet rate; Mid-360 >= 10x 200k poi
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
     out: Dict[str, Any] = {}
-    seen = set()
     for t in registry.device_types():
-        ns = registry.device(t)
-        fn = getattr(ns, "bench_decode", None)
-        if fn is None or id(fn) in seen:
-            continue
-        seen.add(id(fn))
+        dt = registry.device(t)
+        if dt.twin_of is not None:
+            continue  # a twin runs its real type's codec: measured there
         try:
-            out[t] = fn()
+            res = dt.bench_decode()
         except Exception as e:  # noqa: BLE001 - report, keep going
-            out[t] = {"error": f"{type(e).__name__}: {e}"}
+            res = {"error": f"{type(e).__name__}: {e}"}
+        if res is not None:
+            out[t] = res
     if not out:
-        out["note"] = "no device module provides bench_decode()"
+        out["note"] = "no device type provides bench_decode()"
     return out

@@ -100,7 +100,7 @@ async def _scenario(path: str, t0: float, seconds: float, block: float, period: 
 
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
-    from runtime.devices.wt61c import bench_decode
+    from runtime.devices.wt61c.decode import bench_decode
     from runtime.loop import run as run_loop
 
     seconds = getattr(args, "seconds", 5.0)

@@ -270,7 +270,7 @@ class RoverRig:
         raise RuntimeError(f"devices not connected after {timeout:.0f} s: {late}")
 
     async def _motor_link(self, timeout: float) -> Any:
-        from runtime.devices.arduino import link_for
+        from runtime.devices.arduino.link import link_for
 
         ctx = self.app.devices["motor"]
         deadline = time.monotonic() + timeout

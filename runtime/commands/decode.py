@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Dict
 
 from runtime import registry
+from runtime.devices.contract import DeviceType
 
 NAME = "decode"
 HELP = "decode a raw capture (bytes or pcap) with a device codec; JSON lines on stdout"
@@ -16,23 +18,18 @@ DESCRIPTION = (
 )
 
 
-def _decoders() -> dict:
-    out = {}
-    for t in registry.device_types():
-        ns = registry.device(t)
-        if hasattr(ns, "decode"):
-            out[getattr(ns, "DECODE_NAME", t)] = ns
-    return out
+def _decoders() -> Dict[str, DeviceType]:
+    """Device types with a decode command, by name (``scout decode <type>``)."""
+    return {t: dt for t in registry.device_types() if (dt := registry.device(t)).decodes}
 
 
 def register(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="sensor", metavar="SENSOR")
-    for name, ns in sorted(_decoders().items()):
-        sp = sub.add_parser(name, help=getattr(ns, "DECODE_HELP", f"decode {name} input"))
+    for name, dt in sorted(_decoders().items()):
+        sp = sub.add_parser(name, help=dt.decode_help)
         sp.add_argument("input", metavar="INPUT", help="raw byte file, or pcap/pcapng for UDP sensors")
-        if hasattr(ns, "add_decode_args"):
-            ns.add_decode_args(sp)
-        sp.set_defaults(func=ns.decode)
+        dt.add_decode_args(sp)
+        sp.set_defaults(func=dt.decode)
     p.set_defaults(func=_no_sensor)
 
 

@@ -163,7 +163,7 @@ def _drive_stats(app: Any, drives: List[Any], t0: float, duration: float) -> Dic
     obstacle the time from its appearance to the first slower command and to the first STOP."""
     import numpy as np
 
-    from runtime.devices import arduino as arduino_dev
+    from runtime.devices.arduino import twin as arduino_dev
 
     out: Dict[str, Any] = {"commands_published": len(drives)}
     out["stop_commands"] = sum(1 for d in drives if str(d.action).lower() == "stop")

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Annotated, List, Literal
 
 from runtime.settings.base import DeviceConfig, doc

@@ -43,7 +43,6 @@ from runtime.aio import wait_event
 from runtime.devices.base import DeviceContext
 from runtime.messages import DriveCommand
 from runtime.stats import Window
-from runtime.supervisor import ORDER_MOTOR
 
 from .config import ArduinoConfig
 

@@ -46,7 +46,7 @@ from drivers.lakibeam_http import AsyncLakibeamHttp, HttpError, LakibeamHttp, co
 from drivers.udp_link import UdpLink
 from runtime.devices.base import DeviceContext
 from runtime.devices.contract import DeviceType, Feed
-from runtime.messages import LaserScan, MappingEvent
+from runtime.messages import MappingEvent
 from runtime.stats import RateMeter, Window
 
 from . import decode as decode_cmd

@@ -4,10 +4,8 @@
 from __future__ import annotations
 
 import ipaddress
-import socket
 from typing import Annotated, List, Literal, Tuple
 
-from runtime.messages import ImuSample, PointCloud
 from runtime.settings.base import DeviceConfig, doc
 
 

@@ -31,12 +31,11 @@ import time
 import weakref
 from typing import Any, Awaitable, Callable, Dict, List, Optional, Tuple
 
-from drivers import livox as codec, livox_control as lc
+from drivers import livox_control as lc
 from drivers.udp_link import UdpLink
 from runtime.aio import wait_for
 from runtime.devices.base import DeviceContext
 from runtime.devices.contract import DeviceType, Feed
-from runtime.messages import ImuSample, PointCloud
 
 from . import decode as decode_cmd
 from .config import LivoxConfig

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import socket
 from typing import Any, Callable, Dict, Tuple
 
 from drivers.udp_link import UdpLink, normalize_ip

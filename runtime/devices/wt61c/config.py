@@ -28,7 +28,6 @@ Example config::
     motion = "scripted"          # or "scenario" ([sim] table)
 """
 
-
 from __future__ import annotations
 
 from typing import Annotated, List, Literal, Tuple

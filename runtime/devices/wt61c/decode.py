@@ -33,8 +33,6 @@ def decode(args: argparse.Namespace) -> int:
     arrived on a continuously busy line at ``--baud`` (byte offset × 10/baud), and ``stamp`` follows
     from it as in the driver; ``--rate`` replaces stamps by n/rate.
     """
-    from runtime.wire import to_builtins
-
     try:
         with open(args.input, "rb") as f:
             data = f.read()
@@ -86,7 +84,6 @@ def decode(args: argparse.Namespace) -> int:
 
 def bench_decode() -> Dict[str, Any]:
     """Codec throughput on one core: 20 000 readings with some 0x00 filler, fed in 64-byte reads."""
-    import random
 
     rng = random.Random(1)
     parts = []

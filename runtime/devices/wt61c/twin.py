@@ -12,8 +12,8 @@ from typing import Any, Optional
 
 from runtime.devices.base import DeviceContext
 from runtime.devices.contract import DeviceType, Feed
-from runtime.emulators.wit_i2c import WitI2cBusEmulator, scripted_motion
 from runtime.emulators.pty import PtyPort
+from runtime.emulators.wit_i2c import WitI2cBusEmulator, scripted_motion
 from runtime.emulators.wt61c import Corruption, ScriptedMotion, SensorModel, Wt61cEmulator
 from runtime.paths import expand
 from runtime.sim.scenario import scenario_for
@@ -97,7 +97,6 @@ async def run_emulator(ctx: DeviceContext) -> None:
         unregister(ctx)
         if tmpdir is not None:
             shutil.rmtree(tmpdir, ignore_errors=True)
-
 
 
 class Wt61cTwin(DeviceType):

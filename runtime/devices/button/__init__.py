@@ -1,0 +1,1 @@
+"""The mapping button devices: :mod:`.config`, :mod:`.press` (sans-IO timing and feedback), :mod:`.gpio`\n(outputs, the expander byte), :mod:`.button` (one button, the replay feeder), :mod:`.device` (the\nthree types and their runners) and :mod:`.twin` (their emulator twins)."""
