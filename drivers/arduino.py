@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from typing import List, Literal, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, Union
 
 Op = Literal["F", "B", "STOP", "HEARTBEAT", "SERVO1", "SERVO2"]
 OPS: Tuple[str, ...] = ("F", "B", "STOP", "HEARTBEAT", "SERVO1", "SERVO2")
@@ -229,7 +229,8 @@ def classify_line(text: str, recv: float) -> Event:
 
 
 class ReplyParser:
-    """Line-buffered reply decoder. ``feed(bytes, recv)`` then ``events()``.
+    """Line-buffered reply decoder: ``feed(bytes, recv)`` returns the events of the lines it completed
+    (the :class:`drivers.codec.Codec` shape); ``flush(recv)`` ends a final line without its newline.
 
     * Lines end at ``\\n``; a trailing ``\\r`` (Arduino ``Serial.println``) and surrounding blanks are
       stripped; empty lines are skipped.
@@ -246,15 +247,15 @@ class ReplyParser:
         self.max_line = max_line
         self._buf = bytearray()
         self._discarding = False
-        self._events: List[Event] = []
         self.bytes_in = 0
         self.lines = 0
         self.overlong = 0
         self.junk = 0
         self.unknown = 0
 
-    def feed(self, data: Union[bytes, bytearray, memoryview], recv: float) -> None:
+    def feed(self, data: Union[bytes, bytearray, memoryview], recv: float) -> List[Event]:
         """Take received bytes; ``recv`` is the host time they arrived (the events carry it)."""
+        out: List[Event] = []
         data = bytes(data)
         n = len(data)
         self.bytes_in += n
@@ -269,7 +270,7 @@ class ReplyParser:
                         self.overlong += 1
                     else:
                         self._buf += data[start:]
-                return
+                return out
             if self._discarding:
                 self._discarding = False
             elif len(self._buf) + (nl - start) > self.max_line:
@@ -277,11 +278,12 @@ class ReplyParser:
                 self.overlong += 1
             else:
                 self._buf += data[start:nl]
-                self._line(bytes(self._buf), recv)
+                self._line(bytes(self._buf), recv, out)
                 self._buf.clear()
             start = nl + 1
+        return out
 
-    def _line(self, raw: bytes, recv: float) -> None:
+    def _line(self, raw: bytes, recv: float, out: List[Event]) -> None:
         raw = raw.strip(b" \t\r\x00")
         if not raw:
             return
@@ -289,24 +291,23 @@ class ReplyParser:
         if any(b < 0x20 or b > 0x7E for b in raw):
             self.junk += 1
             self.unknown += 1
-            self._events.append(UnknownLine(raw.decode("ascii", "backslashreplace"), recv))
+            out.append(UnknownLine(raw.decode("ascii", "backslashreplace"), recv))
             return
         ev = classify_line(raw.decode("ascii"), recv)
         if isinstance(ev, UnknownLine):
             self.unknown += 1
-        self._events.append(ev)
+        out.append(ev)
 
-    def events(self) -> List[Event]:
-        """Events decoded since the last call, oldest first."""
-        out, self._events = self._events, []
-        return out
+    def flush(self, recv: float) -> List[Event]:
+        """End a final line that has no newline (the end of a capture)."""
+        return self.feed(b"\n", recv)
 
     def reset(self) -> None:
         """Forget a partial line (after a reconnect the old bytes belong to a dead connection)."""
         self._buf.clear()
         self._discarding = False
 
-    def counters(self) -> dict:
+    def counters(self) -> Dict[str, int]:
         return {
             "rx_bytes": self.bytes_in,
             "rx_lines": self.lines,
@@ -319,9 +320,9 @@ class ReplyParser:
 def decode_stream(data: bytes, recv: float = 0.0, max_line: int = DEFAULT_MAX_LINE) -> Tuple[List[Event], dict]:
     """Decode a whole reply capture at once (``scout decode arduino``)."""
     p = ReplyParser(max_line)
-    p.feed(data, recv)
-    p.feed(b"\n", recv)  # flush a final line without its newline
-    return p.events(), p.counters()
+    events = p.feed(data, recv)
+    events += p.flush(recv)
+    return events, p.counters()
 
 
 # ---------------------------------------------------------------------------------------------------

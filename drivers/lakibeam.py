@@ -356,7 +356,7 @@ def _wrap(a: float) -> float:
 
 
 class ScanAssembler:
-    """Datagrams in (:meth:`feed`), :class:`~runtime.messages.LaserScan` s out, counters in :meth:`stats`.
+    """Datagrams in (:meth:`feed`), :class:`~runtime.messages.LaserScan` s out, counters in :meth:`counters` (the :class:`drivers.codec.FlushingCodec` shape).
 
     Deterministic given the same datagrams and receive times. Counters (all ints):
 
@@ -711,7 +711,7 @@ class ScanAssembler:
             origin=self.origin,
         )
 
-    def stats(self) -> Dict[str, int]:
+    def counters(self) -> Dict[str, int]:
         """Every counter, plus ``missing_packets`` (= missing_points / 192, rounded: the bins of one
         lost packet may fall into two turns) and ``clock_resyncs`` of the clock mapper."""
         out = dict(self.c)

@@ -25,7 +25,7 @@ own timestamp.
 Design (BRIEF §1, docs/architecture.md):
 
 * Sans-IO: :class:`LivoxDecoder` takes datagrams and host receive times through :meth:`~LivoxDecoder.feed`
-  and hands messages out through :meth:`~LivoxDecoder.drain`. No sockets, no clock: ``recv`` is passed in,
+  and returns the messages each datagram completed (the :mod:`drivers.codec` shape). No sockets, no clock: ``recv`` is passed in,
   so a recording replays bit-exactly.
 * Per packet only the header is parsed in Python (one ``struct`` call, the checks, sequence and clock
   bookkeeping). The samples of a whole frame are converted in one numpy pass when the frame closes,
@@ -486,11 +486,13 @@ class _FrameBuf:
 
 
 class LivoxDecoder:
-    """The sans-IO codec of one Mid-360: datagrams in (:meth:`feed`), messages out (:meth:`drain`).
+    """The sans-IO codec of one Mid-360 (the :class:`drivers.codec.FlushingCodec` shape): a datagram in
+    (:meth:`feed`), the messages it completed out; :meth:`poll` and :meth:`flush` close pending frames.
 
     Messages are :class:`runtime.messages.PointCloud` (one per frame, in ``frame_id`` after the mount
     transform), :class:`runtime.messages.ImuSample` (rotated into ``frame_id``) and :class:`Notice`.
-    ``counters`` holds every rejection and stream statistic (names in :attr:`COUNTERS`).
+    :meth:`counters` gives every rejection and stream statistic (names in :attr:`COUNTERS`);
+    :attr:`last_packet` the receive time of the newest accepted datagram.
     """
 
     COUNTERS = (
@@ -558,7 +560,7 @@ class LivoxDecoder:
         self.clock_starts = 0
         self.points_seq = SeqTracker()
         self.imu_seq = SeqTracker()
-        self.counters: Dict[str, int] = {k: 0 for k in self.COUNTERS}
+        self.c: Dict[str, int] = {k: 0 for k in self.COUNTERS}
         self.time_type: Optional[int] = None  # of the point stream
         self.imu_time_type: Optional[int] = None
         self.last_data_type: Optional[int] = None
@@ -572,9 +574,19 @@ class LivoxDecoder:
         self._out: List[Any] = []
 
     # -- input ------------------------------------------------------------------------------------
-    def feed(self, data: Union[bytes, bytearray, memoryview], recv: float) -> bool:
-        """Take one datagram received at host time ``recv``; False if it was rejected (and counted)."""
-        c = self.counters
+    def feed(self, data: Union[bytes, bytearray, memoryview], recv: float) -> List[Any]:
+        """Take one datagram received at host time ``recv``; the messages it completed, in order (a
+        rejected datagram is counted and completes nothing)."""
+        self._feed(data, recv)
+        return self._take()
+
+    @property
+    def last_packet(self) -> float:
+        """Receive time of the newest accepted datagram (-inf before the first)."""
+        return self._last_recv
+
+    def _feed(self, data: Union[bytes, bytearray, memoryview], recv: float) -> bool:
+        c = self.c
         n = len(data)
         if n < HEADER_SIZE:
             c["bad_short"] += 1
@@ -643,7 +655,7 @@ class LivoxDecoder:
 
     def _changed(self, stream: str, old: Optional[int], new: int, recv: float) -> None:
         key = "time_type_changes" if stream == "point" else "imu_time_type_changes"
-        self.counters[key] += 1
+        self.c[key] += 1
         self._out.append(
             Notice(
                 "time_type" if stream == "point" else "imu_time_type",
@@ -661,7 +673,7 @@ class LivoxDecoder:
         self._max_ts = None
 
     def _imu(self, data: Any, cnt: int, ts: int, ttype: int, recv: float) -> None:
-        c = self.counters
+        c = self.c
         seq = self.imu_seq
         kind = seq.classify(cnt)
         in_order = kind in (SeqTracker.OK, SeqTracker.RESYNC, SeqTracker.FIRST)
@@ -725,7 +737,7 @@ class LivoxDecoder:
         the old one's last value, so no step back shows, yet its offset to the host moved by the
         time it was off; the minimum-offset mapper would take that in only at the drift rate, and
         every stamp would stay that far in the past. Re-learning costs a few warm-up samples."""
-        self.counters["resyncs"] += 1
+        self.c["resyncs"] += 1
         self._restart_stream(what, ttype, recv)
         self._out.append(
             Notice("resync", f"{what} udp_cnt jumped back beyond the window: stream and host-clock mapping restarted", recv)
@@ -741,14 +753,14 @@ class LivoxDecoder:
             del self._clocks[ttype]
 
     def _time_jump(self, stream: str, detail: str, ttype: int, recv: float) -> None:
-        self.counters["time_jumps"] += 1
+        self.c["time_jumps"] += 1
         self._restart_stream(stream, ttype, recv)  # the time base itself stepped
         self._out.append(Notice("time_jump", detail + ": host-clock mapping restarted", recv))
 
     def _points(
         self, data: Any, dtype: int, interval: int, dot_num: int, cnt: int, ts: int, ttype: int, recv: float
     ) -> None:
-        c = self.counters
+        c = self.c
         seq = self.points_seq
         kind = seq.classify(cnt)
         in_order = kind in (SeqTracker.OK, SeqTracker.RESYNC, SeqTracker.FIRST)
@@ -819,7 +831,7 @@ class LivoxDecoder:
                     self._emit(self._frames.pop(i), recv)
 
     # -- time-driven and end-of-input closing -----------------------------------------------------
-    def poll(self, now: float, idle: Optional[float] = None) -> None:
+    def poll(self, now: float, idle: Optional[float] = None) -> List[Any]:
         """Close pending frames when no packet arrived for ``idle`` seconds (default ``idle_close``).
 
         The live device calls this from a timer, so the last frame before the sensor stops (standby,
@@ -831,10 +843,12 @@ class LivoxDecoder:
         limit = self.idle_close if idle is None else idle
         if self._frames and now - self._last_recv >= limit:
             self._close_all(now)
+        return self._take()
 
-    def flush(self) -> None:
-        """End of input: emit every pending frame."""
-        self._close_all(None)
+    def flush(self, recv: Optional[float] = None) -> List[Any]:
+        """End of input: emit every pending frame (received at ``recv``, default each frame's last packet)."""
+        self._close_all(recv)
+        return self._take()
 
     def _close_all(self, recv: Optional[float]) -> None:
         for i in sorted(self._frames):
@@ -853,7 +867,7 @@ class LivoxDecoder:
         # stream does, instead of being published out of order.
         stamp = t0 * 1e-9 + fb.offset if fb.offset is not None else self._clock(fb.time_type).to_host(t0 * 1e-9)
         if self._last_frame_stamp is not None and stamp <= self._last_frame_stamp:
-            self.counters["nonmonotonic"] += 1
+            self.c["nonmonotonic"] += 1
             return
         self._last_frame_stamp = stamp
         xyz_parts, refl_parts, tag_parts, time_parts = [], [], [], []
@@ -902,7 +916,7 @@ class LivoxDecoder:
             xyz, refl, tag, times = xyz[order], refl[order], tag[order], times[order]
         xyz = self.mount.apply(xyz)
         offsets = (times * 1e-9).astype(np.float32)
-        c = self.counters
+        c = self.c
         c["frames"] += 1
         c["points"] += xyz.shape[0]
         c["zero_points"] += zero
@@ -920,8 +934,7 @@ class LivoxDecoder:
         )
 
     # -- output -----------------------------------------------------------------------------------
-    def drain(self) -> List[Any]:
-        """Messages produced since the last call, in production order."""
+    def _take(self) -> List[Any]:
         out = self._out
         self._out = []
         return out
@@ -930,10 +943,10 @@ class LivoxDecoder:
     def pending_frames(self) -> int:
         return len(self._frames)
 
-    def stats(self) -> Dict[str, int]:
+    def counters(self) -> Dict[str, int]:
         """Counters plus the point stream's time_type (-1 before the first packet) and how often a
         host-clock mapping was (re)started beyond the first."""
-        out = dict(self.counters)
+        out = dict(self.c)
         out["time_type"] = -1 if self.time_type is None else self.time_type
         out["clock_resets"] = max(0, self.clock_starts - 1)
         return out
@@ -1011,7 +1024,7 @@ def bench(packets: int = 20_000, data_type: int = DATA_CARTESIAN_MM, repeats: in
     """Decode throughput of :class:`LivoxDecoder` on synthetic line-rate traffic, one core, no sockets.
 
     Packets are built once (96 points each, 480 µs apart, 1 in 50 points zero, IMU every ~10th packet
-    as on the wire: 200 Hz vs 2083/s); the timed part is feed + drain over all of them, the median of
+    as on the wire: 200 Hz vs 2083/s); the timed part is feeding all of them and the flush, the median of
     ``repeats`` runs. Returns packets/s, points/s and the multiple of the 200 k points/s line rate.
     """
     import time
@@ -1044,11 +1057,11 @@ def bench(packets: int = 20_000, data_type: int = DATA_CARTESIAN_MM, repeats: in
         dec = LivoxDecoder("bench")
         t = time.perf_counter()
         recv = 100.0
+        out: List[Any] = []
         for d in datagrams:
             recv += 0.00044
-            dec.feed(d, recv)
-        dec.flush()
-        out = dec.drain()
+            out += dec.feed(d, recv)
+        out += dec.flush()
         times.append(time.perf_counter() - t)
         npoints = sum(m.xyz.shape[0] for m in out if isinstance(m, PointCloud))
     med = sorted(times)[len(times) // 2]

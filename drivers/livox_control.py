@@ -425,16 +425,18 @@ class _Pending:
 class ControlClient:
     """Request/ACK matching with timeout and retry; no sockets, no clock (``now`` is passed in).
 
-    :meth:`request` queues a :class:`Transmit`; :meth:`receive` matches an ACK by (seq_num, cmd_id)
-    and queues :class:`Completed`; :meth:`poll` retransmits overdue requests (same seq_num, as the
-    reply to the first attempt is just as good) and, after ``retries`` retransmissions, queues
-    :class:`Failed`. Take events with :meth:`drain`.
+    The receive side has the :class:`drivers.codec.Codec` shape: :meth:`feed` takes a datagram from
+    the command port and returns its events (:class:`Completed` for an ACK matched by (seq_num,
+    cmd_id), else :class:`Unsolicited`; nothing for an invalid frame, which is counted). :meth:`request`
+    returns the request's token and the :class:`Transmit` that sends it; :meth:`poll` returns the
+    retransmissions of overdue requests (same seq_num, as the reply to the first attempt is just as
+    good) and, after ``retries`` of them, :class:`Failed`.
     """
 
     timeout: float = 1.0
     retries: int = 2
     seq: int = 0
-    counters: Dict[str, int] = field(
+    c: Dict[str, int] = field(
         default_factory=lambda: {
             "requests": 0,
             "acks": 0,
@@ -445,7 +447,6 @@ class ControlClient:
         }
     )
     _pending: Dict[Tuple[int, int], _Pending] = field(default_factory=dict)
-    _events: List[Event] = field(default_factory=list)
     _next_token: int = 1
 
     def next_seq(self) -> int:
@@ -453,8 +454,8 @@ class ControlClient:
         self.seq = self.seq % 65535 + 1
         return self.seq
 
-    def request(self, cmd_id: int, data: bytes, dest: Tuple[str, int], now: float) -> int:
-        """Queue a REQ; returns a token that its Completed/Failed event will carry."""
+    def request(self, cmd_id: int, data: bytes, dest: Tuple[str, int], now: float) -> Tuple[int, Transmit]:
+        """A REQ: the token its Completed/Failed event will carry, and the datagram to send."""
         seq = self.next_seq()
         while (seq, cmd_id) in self._pending:  # 65535 requests in flight cannot happen; be safe anyway
             seq = self.next_seq()
@@ -462,43 +463,45 @@ class ControlClient:
         token = self._next_token
         self._next_token += 1
         self._pending[(seq, cmd_id)] = _Pending(token, cmd_id, seq, frame, dest, now + self.timeout)
-        self.counters["requests"] += 1
-        self._events.append(Transmit(frame, dest))
-        return token
+        self.c["requests"] += 1
+        return token, Transmit(frame, dest)
 
-    def receive(self, data: bytes, now: float, source: Optional[Tuple[str, int]] = None) -> Optional[ControlFrame]:
-        """Take a datagram from the command port; returns the frame, or None if it was invalid."""
+    def feed(self, data: bytes, recv: float, source: Optional[Tuple[str, int]] = None) -> List[Event]:
+        """A datagram from the command port (received at ``recv``, from ``source``): its events."""
         try:
             frame = parse_frame(data)
         except ControlError as e:
             key = f"bad_{e.reason}"
-            self.counters[key] = self.counters.get(key, 0) + 1
-            return None
+            self.c[key] = self.c.get(key, 0) + 1
+            return []
         p = self._pending.pop((frame.seq, frame.cmd_id), None) if frame.cmd_type == ACK else None
         if p is None:
-            self.counters["unsolicited"] += 1
-            self._events.append(Unsolicited(frame, source))
-            return frame
-        self.counters["acks"] += 1
-        self._events.append(Completed(p.token, p.cmd_id, frame, p.attempts))
-        return frame
+            self.c["unsolicited"] += 1
+            return [Unsolicited(frame, source)]
+        self.c["acks"] += 1
+        return [Completed(p.token, p.cmd_id, frame, p.attempts)]
 
-    def poll(self, now: float) -> None:
+    def counters(self) -> Dict[str, int]:
+        return dict(self.c)
+
+    def poll(self, now: float) -> List[Event]:
         """Retransmit or fail every request whose deadline has passed."""
+        out: List[Event] = []
         for key, p in list(self._pending.items()):
             if now < p.deadline:
                 continue
             if p.attempts > self.retries:
                 del self._pending[key]
-                self.counters["timeouts"] += 1
-                self._events.append(
+                self.c["timeouts"] += 1
+                out.append(
                     Failed(p.token, p.cmd_id, f"no ACK after {p.attempts} attempt(s) of {self.timeout:g} s", p.attempts)
                 )
                 continue
             p.attempts += 1
             p.deadline = now + self.timeout
-            self.counters["retries"] += 1
-            self._events.append(Transmit(p.frame, p.dest))
+            self.c["retries"] += 1
+            out.append(Transmit(p.frame, p.dest))
+        return out
 
     def cancel(self, token: int) -> None:
         for key, p in list(self._pending.items()):
@@ -512,10 +515,6 @@ class ControlClient:
     def pending(self) -> int:
         return len(self._pending)
 
-    def drain(self) -> List[Event]:
-        out = self._events
-        self._events = []
-        return out
 
 
 # -- asyncio wrapper ----------------------------------------------------------------------------------
@@ -572,8 +571,8 @@ class ControlChannel:
             return self._clock()
         return asyncio.get_running_loop().time()
 
-    def _process(self) -> None:
-        for ev in self.client.drain():
+    def _process(self, events: List[Event]) -> None:
+        for ev in events:
             if isinstance(ev, Transmit):
                 try:
                     self.sendto(ev.data, ev.dest)
@@ -599,21 +598,19 @@ class ControlChannel:
 
     def _tick(self) -> None:
         self._timer = None
-        self.client.poll(self._now())
-        self._process()
+        self._process(self.client.poll(self._now()))
 
     def feed(self, data: bytes, addr: Tuple[str, int], recv: Optional[float] = None) -> None:
         """A datagram from the command port."""
-        self.client.receive(data, self._now(), (addr[0], addr[1]))
-        self._process()
+        self._process(self.client.feed(data, self._now(), (addr[0], addr[1])))
 
     async def call(self, cmd_id: int, data: bytes = b"", dest: Optional[Tuple[str, int]] = None) -> ControlFrame:
         """Send a request and return its ACK; raises :class:`ControlTimeout` after every retry."""
         loop = asyncio.get_running_loop()
-        token = self.client.request(cmd_id, data, dest or self.dest, self._now())
+        token, send = self.client.request(cmd_id, data, dest or self.dest, self._now())
         fut: asyncio.Future = loop.create_future()
         self._futures[token] = fut
-        self._process()
+        self._process([send])
         try:
             ev = await fut
         except asyncio.CancelledError:

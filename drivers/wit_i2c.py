@@ -81,6 +81,33 @@ def decode_block(
     )
 
 
+class WitI2cDecoder:
+    """The :class:`drivers.codec.Codec` shape around :func:`decode_block`: one 24-byte block per feed.
+
+    ``stamp`` defaults to ``recv``; the transport passes the transaction's midpoint. Stamps never go
+    backwards (a late thread wake-up cannot reorder samples).
+    """
+
+    def __init__(self, device: str = "wit-i2c", frame_id: str = "imu_link") -> None:
+        self.device = device
+        self.frame_id = frame_id
+        self._last_stamp = -math.inf
+        self.blocks = 0
+        self.bad_length = 0
+
+    def feed(self, data: bytes, recv: float, stamp: Optional[float] = None) -> List[ImuSample]:
+        if len(data) != BLOCK_LEN:
+            self.bad_length += 1
+            return []
+        t = max(recv if stamp is None else stamp, self._last_stamp)
+        self._last_stamp = t
+        self.blocks += 1
+        return [decode_block(data, t, recv, self.device, self.frame_id)]
+
+    def counters(self) -> Dict[str, int]:
+        return {"blocks": self.blocks, "bad_length": self.bad_length}
+
+
 def encode_block(accel: Sequence[float], gyro: Sequence[float], rpy: Sequence[float],
                  mag: Sequence[int] = (0, 0, 0)) -> bytes:
     """The inverse of :func:`decode_block` (for fakes and tests); values saturate at full scale."""

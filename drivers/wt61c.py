@@ -205,7 +205,6 @@ class Wt61cDecoder:
         self.device = device
         self.frame_id = frame_id
         self.parser = FrameParser()
-        self._out: List[ImuSample] = []
         self._acc: Optional[Frame] = None
         self._gyro: Optional[Frame] = None
         self._partial = False  # a frame of the current reading has been seen
@@ -223,14 +222,15 @@ class Wt61cDecoder:
         self._byte_time = byte_time(baud)
         self._triple_time = 3 * FRAME_LEN * self._byte_time
 
-    def feed(self, data: bytes, recv: float) -> int:
-        """Process a chunk received at host time ``recv`` (s); returns how many samples it completed."""
+    def feed(self, data: bytes, recv: float) -> List[ImuSample]:
+        """Process a chunk received at host time ``recv`` (s); the samples it completed, oldest first
+        (the :class:`drivers.codec.Codec` shape)."""
         frames = self.parser.feed(data)
         if not frames:
-            return 0
+            return []
         end = self.parser.offset
         bt = self._byte_time
-        produced = 0
+        out: List[ImuSample] = []
         for f in frames:
             typ = f[0]
             if typ == TYPE_ACC:
@@ -258,12 +258,11 @@ class Wt61cDecoder:
                 if stamp < self._last_stamp:
                     stamp = self._last_stamp
                 self._last_stamp = stamp
-                self._out.append(self._sample(acc, gyro, f, stamp, recv))
-                produced += 1
+                out.append(self._sample(acc, gyro, f, stamp, recv))
             else:
                 self.other_frames += 1
-        self.triples += produced
-        return produced
+        self.triples += len(out)
+        return out
 
     def _sample(self, acc: Frame, gyro: Frame, ang: Frame, stamp: float, recv: float) -> ImuSample:
         a = ACC_SCALE
@@ -279,11 +278,6 @@ class Wt61cDecoder:
             device_rpy=(ang[1] * r, ang[2] * r, ang[3] * r),
             temperature=acc[4] / 340.0 + 36.53,
         )
-
-    def take(self) -> List[ImuSample]:
-        """The samples completed since the last call, oldest first."""
-        out, self._out = self._out, []
-        return out
 
     def reset(self) -> None:
         """Drop partial frames and triples (call after a reconnect: old bytes cannot continue)."""

@@ -103,8 +103,7 @@ def test_parse_command_line_is_strict() -> None:
 
 def _events(data: bytes, **kw: int) -> list:
     p = a.ReplyParser(**kw)
-    p.feed(data, 12.5)
-    return p.events()
+    return p.feed(data, 12.5)
 
 
 def test_every_reply_type() -> None:
@@ -153,8 +152,7 @@ def test_line_endings_and_blank_lines() -> None:
 
 def test_junk_lines_become_unknown_and_are_counted() -> None:
     p = a.ReplyParser()
-    p.feed(b"\xff\xfe\x00garbage\x07\nHeartbeat OK\n~~~\n", 1.0)
-    ev = p.events()
+    ev = p.feed(b"\xff\xfe\x00garbage\x07\nHeartbeat OK\n~~~\n", 1.0)
     assert [type(e).__name__ for e in ev] == ["UnknownLine", "HeartbeatOk", "UnknownLine"]
     c = p.counters()
     assert c["rx_junk"] == 1 and c["rx_unknown"] == 2 and c["rx_lines"] == 3
@@ -162,16 +160,14 @@ def test_junk_lines_become_unknown_and_are_counted() -> None:
 
 def test_overlong_line_is_dropped_whole_and_parsing_resumes() -> None:
     p = a.ReplyParser(max_line=32)
-    p.feed(b"Heartbeat OK\n" + b"x" * 100, 1.0)
-    p.feed(b"y" * 100 + b"Heartbeat OK\n", 2.0)  # still the same overlong line up to this newline
-    p.feed(b"Forward, Speed: 9\n", 3.0)
-    ev = p.events()
+    ev = p.feed(b"Heartbeat OK\n" + b"x" * 100, 1.0)
+    ev += p.feed(b"y" * 100 + b"Heartbeat OK\n", 2.0)  # still the same overlong line up to this newline
+    ev += p.feed(b"Forward, Speed: 9\n", 3.0)
     assert [type(e).__name__ for e in ev] == ["HeartbeatOk", "CommandAck"]
     assert p.counters()["rx_overlong"] == 1
     # A line exactly at the cap is accepted; one byte more is not.
     p2 = a.ReplyParser(max_line=16)
-    p2.feed(b"Forward, Speed:1\n" + b"Forward, Speed: 1\n", 0.0)
-    ev2 = p2.events()
+    ev2 = p2.feed(b"Forward, Speed:1\n" + b"Forward, Speed: 1\n", 0.0)
     assert len(ev2) == 1 and p2.counters()["rx_overlong"] == 1
 
 
@@ -180,21 +176,21 @@ def test_buffer_stays_bounded_on_a_flood_without_newlines() -> None:
     for _ in range(2000):
         p.feed(b"z" * 997, 0.0)
         assert len(p._buf) <= 64
-    p.feed(b"\nHeartbeat OK\n", 0.0)
-    assert [type(e).__name__ for e in p.events()] == ["HeartbeatOk"]
+    assert [type(e).__name__ for e in p.feed(b"\nHeartbeat OK\n", 0.0)] == ["HeartbeatOk"]
 
 
 @settings(max_examples=200)
 @given(data=st.binary(max_size=600), cuts=st.lists(st.integers(0, 600), max_size=20))
 def test_any_bytes_any_chunking_same_events(data: bytes, cuts: list) -> None:
     whole = a.ReplyParser(max_line=40)
-    whole.feed(data, 0.0)
+    got_whole = whole.feed(data, 0.0)
     chunked = a.ReplyParser(max_line=40)
     prev = 0
+    got_chunked = []
     for c in sorted(set(min(c, len(data)) for c in cuts)) + [len(data)]:
-        chunked.feed(data[prev:c], 0.0)
+        got_chunked += chunked.feed(data[prev:c], 0.0)
         prev = c
-    assert whole.events() == chunked.events()
+    assert got_whole == got_chunked
     assert whole.counters() == chunked.counters()
     assert len(chunked._buf) <= 40
 

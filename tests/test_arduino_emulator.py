@@ -44,8 +44,8 @@ def test_replies_are_the_firmware_texts() -> None:
     assert [ln for _, ln in fw.malformed] == [b"F300"]
     # Every reply parses into the right event on the host side.
     p = codec.ReplyParser()
-    p.feed(b"Heartbeat OK\r\nForward, Speed: 150\r\nMotor Stopped\r\nServo1: 45\r\n", 0.0)
-    assert [type(e).__name__ for e in p.events()] == ["HeartbeatOk", "CommandAck", "CommandAck", "CommandAck"]
+    evs = p.feed(b"Heartbeat OK\r\nForward, Speed: 150\r\nMotor Stopped\r\nServo1: 45\r\n", 0.0)
+    assert [type(e).__name__ for e in evs] == ["HeartbeatOk", "CommandAck", "CommandAck", "CommandAck"]
 
 
 def test_split_lines_and_overlong_lines() -> None:
@@ -84,8 +84,8 @@ def test_rc_mode_ignores_serial_motion_and_has_no_watchdog() -> None:
     assert fw.set_mode("computer", 6.0) == b"Mode: Computer\r\n"
     assert not fw.moving
     p = codec.ReplyParser()
-    p.feed(b"Mode: RC\r\nIgnored (RC mode)\r\nMode: Computer\r\n", 0.0)
-    assert [(e.mode, e.ignored) for e in p.events()] == [("rc", False), ("rc", True), ("computer", False)]
+    evs = p.feed(b"Mode: RC\r\nIgnored (RC mode)\r\nMode: Computer\r\n", 0.0)
+    assert [(e.mode, e.ignored) for e in evs] == [("rc", False), ("rc", True), ("computer", False)]
 
 
 def test_changes_are_recorded_with_times_and_causes() -> None:

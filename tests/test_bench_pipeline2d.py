@@ -22,9 +22,8 @@ def test_generated_session_is_real_wire_bytes_in_receive_order() -> None:
     assert [r[0] for r in stream] == sorted(r[0] for r in stream)
     assert all(len(r[2]) == 33 for r in imu) and all(len(r[2]) == 1206 for r in lid)
     dec = wt.Wt61cDecoder()
-    for recv, _, data in imu:
-        dec.feed(data, recv)
-    assert len(dec.take()) == 200 and dec.parser.checksum_failures == 0
+    samples = [s for recv, _, data in imu for s in dec.feed(data, recv)]
+    assert len(samples) == 200 and dec.parser.checksum_failures == 0
     asm = lk.ScanAssembler(lk.AssemblerParams(resolution=0.25, frequency=10.0))
     scans = [s for recv, _, data in lid for s in asm.feed(data, recv)]
     assert len(scans) >= 18 and all(s.ranges.shape[0] == 1440 for s in scans)

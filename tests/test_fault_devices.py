@@ -258,7 +258,7 @@ def test_lakibeam_sensor_clock_step_keeps_scans_on_the_host_clock(step_us: int) 
     scans = _feed(a, pk)
     stamps = np.array([s.stamp for s in scans])
     lag = np.array([s.recv - s.stamp for s in scans])
-    c = a.stats()
+    c = a.counters()
     assert len(scans) >= 1200 * 192 // 1440 - 3  # at most the turns around the step are judged and rejected
     assert np.all(np.diff(stamps) > 0), np.diff(stamps)
     assert np.all(lag >= 0) and np.all(lag < 0.04 + 0.01), lag
@@ -420,21 +420,18 @@ def test_livox_cloud_stamps_stay_in_order_across_a_clock_restart() -> None:
     n = 2000
     for i in range(n):
         t = T0 + i * STEP
-        dec.feed(full_type1(i, t), 900 + (t - T0) * 1e-9 + 0.0005)
-        out += dec.drain()
+        out += dec.feed(full_type1(i, t), 900 + (t - T0) * 1e-9 + 0.0005)
     t_end, recv_end = T0 + n * STEP, 900 + n * STEP * 1e-9
     t1 = t_end - 80_000_000
     for i in range(n):
         r = recv_end + 1.0 + i * STEP * 1e-9
-        dec.poll(r)
-        dec.feed(full_type1(i, t1 + i * STEP, udp_cnt=i), r + (0.040 if i < 50 else 0.0005))
-        out += dec.drain()
-    dec.flush()
-    out += dec.drain()
+        out += dec.poll(r)
+        out += dec.feed(full_type1(i, t1 + i * STEP, udp_cnt=i), r + (0.040 if i < 50 else 0.0005))
+    out += dec.flush()
     stamps = [m.stamp for m in out if isinstance(m, PointCloud)]
-    assert dec.counters["time_jumps"] == 1
+    assert dec.counters()["time_jumps"] == 1
     assert np.all(np.diff(stamps) > 0), np.diff(stamps)
-    assert dec.counters["nonmonotonic"] == 1 and dec.counters["frames"] == len(stamps)
+    assert dec.counters()["nonmonotonic"] == 1 and dec.counters()["frames"] == len(stamps)
 
 
 @pytest.mark.parametrize("imu_first", [False, True])
@@ -456,21 +453,19 @@ def test_livox_frames_keep_their_clock_mapping_across_a_sensor_clock_step(step_s
         t = T0 + i * STEP + (step_ns if i >= k_step else 0)
         r = 900 + i * STEP * 1e-9 + 0.0005
         if i % 10 == 0 or (imu_first and i == k_step):  # IMU at ~200 Hz on its own stream
-            dec.feed(encode_imu((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), udp_cnt=imu_cnt, timestamp=t), r - 0.0001)
+            out += dec.feed(encode_imu((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), udp_cnt=imu_cnt, timestamp=t), r - 0.0001)
             imu_cnt += 1
-        dec.poll(r)
-        dec.feed(full_type1(i, t), r)
-        out += dec.drain()
-    dec.flush()
-    out += dec.drain()
+        out += dec.poll(r)
+        out += dec.feed(full_type1(i, t), r)
+    out += dec.flush()
     clouds = [m for m in out if isinstance(m, PointCloud)]
     stamps = np.array([m.stamp for m in clouds])
     lag = np.array([m.recv - m.stamp for m in clouds])
     assert np.all(np.diff(stamps) > 0), np.diff(stamps)
     assert np.all(lag >= 0) and np.all(lag < 0.1 + 0.01), lag
-    assert dec.counters["nonmonotonic"] == 0
+    assert dec.counters()["nonmonotonic"] == 0
     # all points of the run arrive in frames: the step neither loses nor holds back any
-    assert dec.counters["points"] == n * 96 and dec.counters["late"] == 0
+    assert dec.counters()["points"] == n * 96 and dec.counters()["late"] == 0
 
 
 # -- button: unplugged while running ------------------------------------------------------------------------

@@ -134,7 +134,7 @@ def test_assembler_counts_every_rejection() -> None:
     ):
         assert a.feed(d, 1.0) == []
     _feed(a, good)
-    st = a.stats()
+    st = a.counters()
     for k in ("bad_length", "bad_factory", "bad_flag", "no_valid_azimuth", "azimuth_sequence", "resolution_mismatch"):
         assert st[k] == 1, k
     assert st["packets"] == 9 and st["accepted"] == 3 and _accounted(st) == 9
@@ -163,7 +163,7 @@ def test_steady_stream_gives_fixed_grid(res: float, freq: float) -> None:
     np.testing.assert_allclose(np.diff(stamps), 1 / freq, rtol=1e-4)
     # the stamp is on the host clock: the receive time of bin 0's packet minus its flight
     assert 0 < scans[0].recv - scans[0].stamp - 1 / freq < 0.01
-    st = a.stats()
+    st = a.counters()
     assert st["scans"] == 5 and st["accepted"] == len(pkts) and st["rejected_missing"] == 0
     assert a.measured_hz == pytest.approx(freq, rel=1e-4)
 
@@ -182,7 +182,7 @@ def test_revolutions_start_mid_packet_and_first_partial_turn_is_rejected() -> No
     a = _asm()
     pkts = stream(packets=40, first_point=700)
     scans = _feed(a, pkts)
-    st = a.stats()
+    st = a.counters()
     assert st["rejected_partial"] == 1  # the turn the stream started in
     assert len(scans) == (700 + 40 * 192) // 1440 - 1
     for s in scans:
@@ -207,7 +207,7 @@ def test_timestamp_wrap_is_seamless() -> None:
     a = _asm(0.1, 30)
     pkts = stream(30, 0.1, packets=200, ts0=2**32 - 50_000)
     scans = _feed(a, pkts)
-    st = a.stats()
+    st = a.counters()
     assert st["clock_resets"] == st["gaps"] == st["reordered"] == 0 and len(scans) == 10
     np.testing.assert_allclose(np.diff([s.stamp for s in scans]), 1 / 30, atol=2e-6)
     for s in scans:
@@ -224,7 +224,7 @@ def test_loss_of_one_packet_anywhere_keeps_beam_count_and_grid(res: float, freq:
         a = _asm(res, freq)
         scans = _feed(a, pkts[:drop] + pkts[drop + 1 :])
         assert len(scans) == len(ref), drop
-        assert a.stats()["missing_packets"] == 1
+        assert a.counters()["missing_packets"] == 1
         for s, r in zip(scans, ref):
             assert s.ranges.shape == (n,) and s.angle_min == r.angle_min and s.angle_increment == r.angle_increment
             hole = ~np.isfinite(s.ranges)
@@ -239,12 +239,12 @@ def test_too_many_missing_packets_rejects_the_turn() -> None:
     pkts = stream(packets=40)
     a = _asm(max_missing_packets=2)
     scans = _feed(a, pkts[:17] + pkts[20:])  # three lost in the third turn
-    st = a.stats()
+    st = a.counters()
     assert st["rejected_missing"] == 1 and st["missing_packets"] == 3
     assert len(scans) == len(_feed(_asm(), pkts)) - 1
     a = _asm(max_missing_packets=0)
     _feed(a, pkts[:10] + pkts[11:])
-    assert a.stats()["rejected_missing"] == 1
+    assert a.counters()["rejected_missing"] == 1
 
 
 def test_reordering_rejects_that_turn_only() -> None:
@@ -254,7 +254,7 @@ def test_reordering_rejects_that_turn_only() -> None:
     swapped[17], swapped[18] = swapped[18], swapped[17]
     a = _asm()
     scans = _feed(a, swapped)
-    st = a.stats()
+    st = a.counters()
     assert st["reordered"] == 1 and st["rejected_reordered"] == 1
     assert len(scans) == len(ref) - 1
     kept = {round(s.stamp, 6) for s in scans}
@@ -268,7 +268,7 @@ def test_late_packet_of_a_finished_turn_is_dropped_not_fatal() -> None:
     order.insert(17, late)  # ... arrives during turn 2
     a = _asm()
     scans = _feed(a, order)
-    st = a.stats()
+    st = a.counters()
     assert st["late"] == 1 and st["rejected_reordered"] == 0
     assert st["missing_packets"] >= 1 and len(scans) == len(_feed(_asm(), pkts))
 
@@ -284,7 +284,7 @@ def test_duplicates_are_dropped() -> None:
     dup.insert(20, pkts[15])  # a duplicate that is also late
     a = _asm()
     scans = _feed(a, dup)
-    assert a.stats()["duplicates"] == 11 and a.stats()["rejected_reordered"] == 0
+    assert a.counters()["duplicates"] == 11 and a.counters()["rejected_reordered"] == 0
     assert len(scans) == len(ref)
     for s, r in zip(scans, ref):
         np.testing.assert_array_equal(s.ranges, r.ranges)
@@ -298,7 +298,7 @@ def test_a_pause_longer_than_a_turn_never_merges_two_turns() -> None:
         finite = s.ranges[np.isfinite(s.ranges)]
         turns = np.unique(((finite * 1000).round().astype(int) - 1000) // 5000)
         assert turns.size == 1  # every return of a scan comes from one turn
-    assert a.stats()["turns_skipped"] + a.stats()["rejected_missing"] >= 1
+    assert a.counters()["turns_skipped"] + a.counters()["rejected_missing"] >= 1
 
 
 def test_stream_gap_and_clock_restart_resync() -> None:
@@ -307,7 +307,7 @@ def test_stream_gap_and_clock_restart_resync() -> None:
     a = _asm()
     n1 = len(_feed(a, pkts))
     n2 = len(_feed(a, later))
-    st = a.stats()
+    st = a.counters()
     assert st["gaps"] == 1 and n2 >= n1 - 1 and _accounted(st) == 60
     # a restart of the sensor clock without a receive gap (reboot faster than max_gap is unlikely,
     # but a clock reset command does it)
@@ -315,7 +315,7 @@ def test_stream_gap_and_clock_restart_resync() -> None:
     _feed(a, pkts)
     back = stream(packets=30, ts0=5, recv0=pkts[-1][1] + 0.01)
     scans = _feed(a, back)
-    assert a.stats()["clock_resets"] == 1 and len(scans) >= 2
+    assert a.counters()["clock_resets"] == 1 and len(scans) >= 2
 
 
 def test_mounting_and_conventions_rotate_the_grid() -> None:

@@ -66,7 +66,7 @@ def test_round_trip_matches_the_ray_cast_world(freq: int, res: float) -> None:
             resolution=res, mounting=mount, noise=noise, timestamp_start=2**32 - 200_000,
         )
         await _run(rx, emu, 0.75 if freq == 30 else 0.85)
-        st = rx.asm.stats()
+        st = rx.asm.counters()
         assert len(rx.scans) >= 4 and st["rejected_missing"] == st["rejected_reordered"] == 0
         c, s_ = math.cos(pose[2]), math.sin(pose[2])
         origin = (pose[0] + c * mount.x - s_ * mount.y, pose[1] + s_ * mount.x + c * mount.y)
@@ -126,7 +126,7 @@ def test_pacing_is_the_real_packet_rate() -> None:
         # never faster than the device; slower only when this machine is very busy
         assert sent <= 562.5 * elapsed + 2 and sent >= 0.6 * 562.5 * 1.0
         await asyncio.sleep(0.05)
-        assert rx.asm.stats()["packets"] == sent
+        assert rx.asm.counters()["packets"] == sent
         rx.link.close()
 
     run_async(main())
@@ -153,7 +153,7 @@ def test_faults_are_injected_and_each_one_is_counted() -> None:
         )
         link = await _run(rx, emu, 1.5)
         e = emu.stats()
-        a = rx.asm.stats()
+        a = rx.asm.counters()
         for k in ("lost", "reordered", "duplicated", "truncated", "foreign", "corrupted"):
             assert e.get(k, 0) > 0, k
         assert link["foreign"] == e["foreign"]  # every packet from 127.0.0.99 was ignored
@@ -190,7 +190,7 @@ def test_two_sensors_on_different_ports_at_once() -> None:
         assert len(rx1.scans) >= 10 and len(rx2.scans) >= 8
         assert rx1.scans[0].ranges.shape == (1440,) and rx2.scans[0].ranges.shape == (3600,)
         assert rx1.link.foreign == e3.stats()["sent"] > 0 and rx2.link.foreign == 0
-        assert rx1.asm.stats()["packets"] == e1.stats()["sent"] and rx2.asm.stats()["packets"] == e2.stats()["sent"]
+        assert rx1.asm.counters()["packets"] == e1.stats()["sent"] and rx2.asm.counters()["packets"] == e2.stats()["sent"]
         # each sees its own room: sensor 1 in room A (closed), sensor 2 in room E
         assert np.nanmax(np.where(np.isfinite(rx1.scans[-1].ranges), rx1.scans[-1].ranges, np.nan)) < 12
         for rx in (rx1, rx2):

@@ -24,7 +24,7 @@ def _base(res: float) -> Tuple[Tuple[bytes, float], ...]:
 
 
 def _check(a: lk.ScanAssembler, scans: list) -> None:
-    st = a.stats()
+    st = a.counters()
     assert _accounted(st) == st["packets"]
     for s in scans:
         assert s.ranges.shape == (a.n,) and s.time_offsets.shape == (a.n,) and s.intensities.shape == (a.n,)
@@ -42,7 +42,7 @@ def test_random_datagrams_never_raise(datagrams: List[bytes]) -> None:
         scans += a.feed(d, float(i) * 0.005)
     scans += a.flush(1.0)
     _check(a, scans)
-    assert a.stats()["packets"] == len(datagrams)
+    assert a.counters()["packets"] == len(datagrams)
 
 
 _ops = hst.tuples(
@@ -102,7 +102,7 @@ def test_duplicated_datagrams_change_nothing(res: float, dups: List[int]) -> Non
         dup += [p] * dups.count(i)
     a = lk.ScanAssembler(lk.AssemblerParams(resolution=res))
     got = [s for d, r in dup for s in a.feed(d, r)]
-    assert len(got) == len(ref) and a.stats()["duplicates"] == len(dups)
+    assert len(got) == len(ref) and a.counters()["duplicates"] == len(dups)
     for s, r in zip(got, ref):
         np.testing.assert_array_equal(s.ranges, r.ranges)
         assert s.stamp == r.stamp

@@ -190,9 +190,9 @@ def test_every_rejection_rule(mutate, reason):
         parse_header(mutate(data))
     assert e.value.reason == reason
     dec = LivoxDecoder()
-    assert dec.feed(mutate(data), 1.0) is False
-    assert dec.counters[f"bad_{reason}"] == 1
-    assert dec.counters["packets"] == 0
+    assert dec.feed(mutate(data), 1.0) == []
+    assert dec.counters()[f"bad_{reason}"] == 1
+    assert dec.counters()["packets"] == 0
 
 
 # -- frame assembly -------------------------------------------------------------------------------------
@@ -219,10 +219,8 @@ def stream(n, start=T0, lose=(), order=None, dup=()):
 def run(dec, pairs):
     out = []
     for d, r in pairs:
-        dec.feed(d, r)
-        out += dec.drain()
-    dec.flush()
-    return out + dec.drain()
+        out += dec.feed(d, r)
+    return out + dec.flush()
 
 
 def clouds(msgs):
@@ -248,8 +246,8 @@ def test_frames_are_cut_by_timestamp_on_the_period_grid():
     np.testing.assert_allclose(np.diff(stamps)[:2], [0.1, 0.1], atol=STEP * 1e-9)
     # recv is 2 ms after the first point, 1.525 ms after the last one (the packet leaves after it)
     assert stamps[0] == pytest.approx(500.0 + T0 * 1e-9 + 0.002 - 0.000475, abs=1e-6)
-    assert dec.counters["lost"] == 0 and dec.counters["frames"] == 4
-    assert dec.counters["points"] == n * 96
+    assert dec.counters()["lost"] == 0 and dec.counters()["frames"] == 4
+    assert dec.counters()["points"] == n * 96
 
 
 def test_loss_shortens_frames_but_keeps_the_grid():
@@ -258,7 +256,7 @@ def test_loss_shortens_frames_but_keeps_the_grid():
     lossy = clouds(run(dec, stream(700, lose={5, 6, 7, 300, 699 - 1})))
     assert len(lossy) == len(full)
     assert [round(a.stamp, 6) for a in lossy] == [round(b.stamp, 6) for b in full]
-    assert dec.counters["lost"] == 5
+    assert dec.counters()["lost"] == 5
     assert sum(m.xyz.shape[0] for m in lossy) == (700 - 5) * 96
 
 
@@ -271,9 +269,9 @@ def test_reordering_is_detected_and_points_stay_in_time_order():
 
     dec = LivoxDecoder()
     fr = clouds(run(dec, stream(700, order=swap_pairs)))
-    assert dec.counters["reordered"] == len(range(10, 699, 50))
-    assert dec.counters["lost"] == 0  # a late packet refunds the loss its gap was counted as
-    assert dec.counters["late"] == 0
+    assert dec.counters()["reordered"] == len(range(10, 699, 50))
+    assert dec.counters()["lost"] == 0  # a late packet refunds the loss its gap was counted as
+    assert dec.counters()["late"] == 0
     assert sum(m.xyz.shape[0] for m in fr) == 700 * 96
     for m in fr:
         assert np.all(np.diff(m.time_offsets) >= 0)
@@ -289,7 +287,7 @@ def test_reordering_across_a_frame_boundary_within_the_window():
 
     dec = LivoxDecoder(reorder_window=0.002)
     fr = clouds(run(dec, stream(500, order=swap)))
-    assert dec.counters["late"] == 0 and dec.counters["reordered"] == 1
+    assert dec.counters()["late"] == 0 and dec.counters()["reordered"] == 1
     assert fr[0].xyz.shape[0] == 209 * 96
 
 
@@ -302,15 +300,15 @@ def test_a_packet_later_than_the_window_is_dropped_and_counted():
 
     dec = LivoxDecoder(reorder_window=0.002)
     fr = clouds(run(dec, stream(500, order=delay)))
-    assert dec.counters["late"] == 1
-    assert dec.counters["reordered"] == 1 and dec.counters["lost"] == 0
+    assert dec.counters()["late"] == 1
+    assert dec.counters()["reordered"] == 1 and dec.counters()["lost"] == 0
     assert sum(m.xyz.shape[0] for m in fr) == 499 * 96
 
 
 def test_duplicates_are_dropped():
     dec = LivoxDecoder()
     fr = clouds(run(dec, stream(300, dup={3, 150})))
-    assert dec.counters["duplicates"] == 2
+    assert dec.counters()["duplicates"] == 2
     assert sum(m.xyz.shape[0] for m in fr) == 300 * 96
 
 
@@ -321,14 +319,14 @@ def test_udp_cnt_wraps_without_loss():
         ts = T0 + i * STEP
         pairs.append((full_type1(i, ts, udp_cnt=(65520 + i) & 0xFFFF), 500 + ts * 1e-9))
     run(dec, pairs)
-    assert dec.counters["lost"] == 0 and dec.counters["reordered"] == 0 and dec.counters["resyncs"] == 0
+    assert dec.counters()["lost"] == 0 and dec.counters()["reordered"] == 0 and dec.counters()["resyncs"] == 0
 
 
 def test_zero_points_dropped_and_counted():
     dec = LivoxDecoder()
     pairs = [(full_type1(i, T0 + i * STEP, zero_every=4), 500 + i * 0.00048) for i in range(10)]
     fr = clouds(run(dec, pairs))
-    assert dec.counters["zero_points"] == 10 * 24
+    assert dec.counters()["zero_points"] == 10 * 24
     assert sum(m.xyz.shape[0] for m in fr) == 10 * 72
     assert not np.any(np.all(fr[0].xyz == 0, axis=1))
 
@@ -337,31 +335,28 @@ def test_mount_transform_to_base_link():
     pts = [(1000, 0, 0, 9, 0)] + [(0, 2000, 0, 9, 0)] * 95
     data = hand_packet(1, type1_body(pts), ts=T0)
     dec = LivoxDecoder(mount=Mount(xyz=(0.1, 0.0, 0.5), rpy=(0.0, 0.0, math.pi / 2)))
-    dec.feed(data, 500.0)
-    dec.flush()
-    (m,) = clouds(dec.drain())
+    (m,) = clouds(dec.feed(data, 500.0) + dec.flush())
     np.testing.assert_allclose(m.xyz[0], [0.1, 1.0, 0.5], atol=1e-6)  # sensor +x -> base +y
     np.testing.assert_allclose(m.xyz[1], [0.1 - 2.0, 0.0, 0.5], atol=1e-6)  # sensor +y -> base -x
     # upside-down mount: roll pi
     dec = LivoxDecoder(mount=Mount(rpy=(math.pi, 0.0, 0.0)))
-    dec.feed(data, 500.0)
-    dec.flush()
-    (m,) = clouds(dec.drain())
+    (m,) = clouds(dec.feed(data, 500.0) + dec.flush())
     np.testing.assert_allclose(m.xyz[1], [0.0, -2.0, 0.0], atol=1e-6)
 
 
 def test_imu_samples_rotated_and_stamped():
     dec = LivoxDecoder("mid", mount=Mount(rpy=(0.0, 0.0, math.pi / 2)), imu_frame_id="base_link", clock_warmup=0)
     body = struct.pack("<6f", 0.0, 0.0, 0.5, 1.0, 0.0, 1.0)
+    msgs = []
     for i in range(3):
-        dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 600.0 + i * 0.005 + 0.001)
-    imu = [m for m in dec.drain() if isinstance(m, ImuSample)]
+        msgs += dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 600.0 + i * 0.005 + 0.001)
+    imu = [m for m in msgs if isinstance(m, ImuSample)]
     assert len(imu) == 3
     np.testing.assert_allclose(imu[0].accel, (0.0, G, G), atol=1e-5)  # sensor +x -> base +y
     np.testing.assert_allclose(imu[0].gyro, (0.0, 0.0, 0.5), atol=1e-7)
     assert imu[0].device == "mid" and imu[0].frame_id == "base_link"
     np.testing.assert_allclose([m.stamp for m in imu], [600.001, 600.006, 600.011], atol=1e-9)
-    assert dec.counters["imu_packets"] == 3
+    assert dec.counters()["imu_packets"] == 3
 
 
 def test_time_type_change_restarts_mapping_without_a_jump():
@@ -387,8 +382,8 @@ def test_time_type_change_restarts_mapping_without_a_jump():
     stamps = np.array([m.stamp for m in fr])
     assert np.all(np.diff(stamps) > 0) and np.all(np.diff(stamps) < 0.15)  # no jump in host time
     assert np.all(stamps <= np.array([m.recv for m in fr]))
-    assert dec.counters["time_type_changes"] == 1 and dec.stats()["time_type"] == 1
-    assert dec.counters["late"] == 0 and dec.counters["lost"] == 0
+    assert dec.counters()["time_type_changes"] == 1 and dec.counters()["time_type"] == 1
+    assert dec.counters()["late"] == 0 and dec.counters()["lost"] == 0
 
 
 def test_time_type_switch_with_interleaved_point_and_imu_streams():
@@ -409,26 +404,24 @@ def test_time_type_switch_with_interleaved_point_and_imu_streams():
             ptp = t >= switch
             ts = (ptp0 + int(t * 1e9)) if ptp else (T0 + int(t * 1e9))
             d = hand_packet(1, type1_body([(1000, 0, 0, 1, 0)] * 96), udp_cnt=pkt_i, ts=ts, time_type=int(ptp))
-            dec.feed(d, recv0 + t_end + 0.0005)
+            msgs += dec.feed(d, recv0 + t_end + 0.0005)
             pkt_i += 1
         while imu_i * 0.005 < t_end:
             t = imu_i * 0.005
             ptp = t >= switch
             ts = (ptp0 + int(t * 1e9)) if ptp else (T0 + int(t * 1e9))
             body = struct.pack("<6f", 0, 0, 0, 0, 0, 1)
-            dec.feed(hand_packet(0, body, udp_cnt=imu_i, ts=ts, time_type=int(ptp), crc=True), recv0 + t_end + 0.0005)
+            msgs += dec.feed(hand_packet(0, body, udp_cnt=imu_i, ts=ts, time_type=int(ptp), crc=True), recv0 + t_end + 0.0005)
             imu_i += 1
-        msgs += dec.drain()
-    dec.flush()
-    msgs += dec.drain()
-    assert dec.counters["time_type_changes"] == 1 and dec.counters["imu_time_type_changes"] == 1
-    assert dec.counters["late"] == 0 and dec.counters["time_jumps"] == 0
+    msgs += dec.flush()
+    assert dec.counters()["time_type_changes"] == 1 and dec.counters()["imu_time_type_changes"] == 1
+    assert dec.counters()["late"] == 0 and dec.counters()["time_jumps"] == 0
     imu_msgs = [m for m in msgs if isinstance(m, ImuSample)]
     imu = np.array([m.stamp for m in imu_msgs])
     # IMU samples wait while a new time base's mapping settles (32 packets of either stream)
-    assert 0 < dec.counters["imu_warmup"] <= 6 and dec.counters["imu_nonmonotonic"] == 0
-    assert len(imu) == 100 - dec.counters["imu_warmup"]
-    assert np.all(np.diff(imu) > 0.004) and np.all(np.diff(imu) < 0.005 * (1 + dec.counters["imu_warmup"]) + 0.001)
+    assert 0 < dec.counters()["imu_warmup"] <= 6 and dec.counters()["imu_nonmonotonic"] == 0
+    assert len(imu) == 100 - dec.counters()["imu_warmup"]
+    assert np.all(np.diff(imu) > 0.004) and np.all(np.diff(imu) < 0.005 * (1 + dec.counters()["imu_warmup"]) + 0.001)
     fr = clouds(msgs)
     stamps = np.array([m.stamp for m in fr])
     assert np.all(np.diff(stamps) > 0) and np.all(np.diff(stamps) <= 0.1 + 1e-3)
@@ -445,8 +438,8 @@ def test_sensor_time_stepping_back_restarts_instead_of_dropping():
     # counter continues, time goes back 3 s (clock step)
     pairs += [(full_type1(300 + i, T0 - 3 * 10**9 + i * STEP), 900.144 + i * 0.00048) for i in range(300)]
     msgs = run(dec, pairs)
-    assert dec.counters["time_jumps"] == 1
-    assert dec.counters["late"] == 0
+    assert dec.counters()["time_jumps"] == 1
+    assert dec.counters()["late"] == 0
     assert sum(m.xyz.shape[0] for m in clouds(msgs)) == 600 * 96
     assert [n.kind for n in msgs if isinstance(n, Notice)] == ["time_jump"]
 
@@ -456,8 +449,8 @@ def test_counter_restart_resyncs():
     pairs = [(full_type1(i, T0 + i * STEP, udp_cnt=30000 + i), 900 + i * 0.00048) for i in range(100)]
     pairs += [(full_type1(i, T0 + (100 + i) * STEP, udp_cnt=i), 900.048 + i * 0.00048) for i in range(100)]
     run(dec, pairs)
-    assert dec.counters["resyncs"] == 1
-    assert dec.counters["point_packets"] == 200
+    assert dec.counters()["resyncs"] == 1
+    assert dec.counters()["point_packets"] == 200
 
 
 def test_a_quick_reboot_restarts_the_clock_mapping_even_when_no_time_step_shows():
@@ -469,7 +462,7 @@ def test_a_quick_reboot_restarts_the_clock_mapping_even_when_no_time_step_shows(
     # powered on again at host0 + 6.3: sensor time 1.3 s at host0 + 7.6 (later than the old 1.06 s)
     after = [(full_type1(i, 13 * 10**8 + i * STEP, udp_cnt=i), host0 + 7.6 + i * STEP * 1e-9 + 0.002) for i in range(1000)]
     msgs = run(dec, before + after)
-    assert dec.counters["resyncs"] == 1 and dec.counters["time_jumps"] == 0
+    assert dec.counters()["resyncs"] == 1 and dec.counters()["time_jumps"] == 0
     late = [m for m in clouds(msgs) if m.recv > host0 + 7.7]  # (the frame pending at the restart is old)
     assert len(late) >= 3, "frames after the reboot"
     lags = [m.recv - m.stamp for m in late]
@@ -479,13 +472,12 @@ def test_a_quick_reboot_restarts_the_clock_mapping_even_when_no_time_step_shows(
 
 def test_poll_closes_the_last_frame_when_the_stream_stops():
     dec = LivoxDecoder(frame_period=0.1)
+    msgs = []
     for i in range(10):
-        dec.feed(full_type1(i, T0 + i * STEP), 50.0 + i * 0.00048)
-    assert not clouds(dec.drain())
-    dec.poll(50.3)  # a loop stall of 0.3 s: the rest of the frame may be queued in the socket
-    assert not clouds(dec.drain())
-    dec.poll(50.6)
-    (m,) = clouds(dec.drain())
+        msgs += dec.feed(full_type1(i, T0 + i * STEP), 50.0 + i * 0.00048)
+    assert not clouds(msgs)
+    assert not clouds(dec.poll(50.3))  # a loop stall of 0.3 s: the rest of the frame may be queued in the socket
+    (m,) = clouds(dec.poll(50.6))
     assert m.xyz.shape[0] == 960 and m.recv == pytest.approx(50.6)
 
 
@@ -494,10 +486,10 @@ def test_mixed_data_types_in_one_frame():
     a = hand_packet(1, type1_body([(1000, 0, 0, 1, 0)] * 96), udp_cnt=0, ts=T0)
     b = hand_packet(2, type2_body([(0, 100, 0, 2, 0)] * 96), udp_cnt=1, ts=T0 + STEP)
     c = hand_packet(3, type3_body([(3000, 0, 0, 3, 0)] * 96), udp_cnt=2, ts=T0 + 2 * STEP)
+    msgs = []
     for i, d in enumerate((c, a, b)):
-        dec.feed(d, 10.0 + i * 0.001)
-    dec.flush()
-    (m,) = clouds(dec.drain())
+        msgs += dec.feed(d, 10.0 + i * 0.001)
+    (m,) = clouds(msgs + dec.flush())
     assert m.xyz.shape == (288, 3)
     assert m.reflectivity[[0, 96, 192]].tolist() == [1, 2, 3]  # sorted back into time order
     np.testing.assert_allclose(m.xyz[[0, 96, 192]], [[1, 0, 0], [0, 1, 0], [0, 0, 3]], atol=1e-6)
@@ -507,10 +499,10 @@ def test_timestamps_beyond_int64_are_handled():
     """u64 ns timestamps with the top bit set (found by the fuzzer): no overflow anywhere."""
     top = 2**64 - 10 * STEP
     dec = LivoxDecoder()
+    msgs = []
     for i in range(5):
-        dec.feed(full_type1(i, top + i * STEP), 10.0 + i * 0.00048)
-    dec.flush()
-    (m,) = clouds(dec.drain())
+        msgs += dec.feed(full_type1(i, top + i * STEP), 10.0 + i * 0.00048)
+    (m,) = clouds(msgs + dec.flush())
     assert m.xyz.shape[0] == 480
     np.testing.assert_allclose(m.time_offsets[[0, 96, 479]], [0.0, 480e-6, 4 * 480e-6 + 475e-6], atol=1e-7)
 
@@ -523,10 +515,11 @@ def test_imu_waits_for_the_clock_mapping_to_settle_and_never_steps_back():
     body = struct.pack("<6f", 0, 0, 0, 0, 0, 1)
     # the first packets come with 8 ms of extra latency, then 0.1 ms: the offset falls by ~8 ms
     lat = [0.008, 0.008, 0.008, 0.0001, 0.0001, 0.0001, 0.0001, 0.0001]
+    msgs = []
     for i, l in enumerate(lat):
-        dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 10.0 + i * 0.005 + l)
-    stamps = [m.stamp for m in dec.drain() if isinstance(m, ImuSample)]
-    assert dec.counters["imu_warmup"] == 3 and len(stamps) == 5
+        msgs += dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 10.0 + i * 0.005 + l)
+    stamps = [m.stamp for m in msgs if isinstance(m, ImuSample)]
+    assert dec.counters()["imu_warmup"] == 3 and len(stamps) == 5
     assert np.all(np.diff(stamps) > 0)
     # 40 s of packets 8 ms late let the offset creep up by the drift allowance (2e-4 s/s -> 8 ms);
     # then one prompt packet drops it by ~8 ms, more than the 5 ms spacing: that sample would step
@@ -535,10 +528,9 @@ def test_imu_waits_for_the_clock_mapping_to_settle_and_never_steps_back():
     for _ in range(8000):
         dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 10.0 + i * 0.005 + 0.008)
         i += 1
-    dec.drain()
-    dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 10.0 + i * 0.005 + 0.0001)
-    assert [m for m in dec.drain() if isinstance(m, ImuSample)] == []
-    assert dec.counters["imu_nonmonotonic"] == 1
+    out = dec.feed(hand_packet(0, body, udp_cnt=i, ts=T0 + i * 5_000_000, crc=True), 10.0 + i * 0.005 + 0.0001)
+    assert [m for m in out if isinstance(m, ImuSample)] == []
+    assert dec.counters()["imu_nonmonotonic"] == 1
 
 
 def test_clock_mapper_takes_minimum_latency_and_ignores_stall_bursts():
@@ -606,7 +598,6 @@ def test_fuzz_random_bytes_never_raise(data):
     dec.feed(data, 1.0)
     dec.poll(5.0)
     dec.flush()
-    dec.drain()
     try:
         decode_packet(data)
     except PacketError:
@@ -642,14 +633,15 @@ def test_fuzz_mutated_packets_stream(ops):
             d = d[: pos % (len(d) + 1)]
         recv += dt
         fed += 1
-        ok += dec.feed(bytes(d), recv)
-        for m in dec.drain():
+        before = dec.counters()["packets"]
+        msgs = dec.feed(bytes(d), recv)
+        ok += dec.counters()["packets"] - before
+        for m in msgs:
             if isinstance(m, PointCloud):
                 assert m.xyz.shape[0] == m.reflectivity.shape[0] == m.time_offsets.shape[0]
                 assert np.all(np.isfinite(m.xyz))
     dec.flush()
-    dec.drain()
-    c = dec.counters
+    c = dec.counters()
     rejected = sum(v for k, v in c.items() if k.startswith("bad_"))
     assert rejected + c["packets"] == fed and c["packets"] == ok
     assert dec.pending_frames == 0

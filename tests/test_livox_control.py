@@ -151,8 +151,8 @@ def test_fuzz_parsers_raise_only_control_error(data):
         except ControlError:
             pass
     client = ControlClient()
-    client.receive(data, 0.0)
-    client.drain()
+    events = client.feed(data, 0.0)
+    assert all(isinstance(e, lc.Unsolicited) for e in events)
 
 
 def test_frame_too_long_refused():
@@ -180,60 +180,50 @@ def ack_for(frame_bytes, data=b"\x00\x00\x00", cmd_id=None, seq=None):
 
 def test_client_matches_ack_by_seq_and_cmd_id():
     c = ControlClient(timeout=1.0, retries=2)
-    t1 = c.request(0x0100, lc.encode_kv([(0x1A, b"\x01")]), DEV, now=0.0)
-    t2 = c.request(0x0101, lc.encode_inquire([0x8006]), DEV, now=0.0)
-    sends = c.drain()
+    t1, s1 = c.request(0x0100, lc.encode_kv([(0x1A, b"\x01")]), DEV, now=0.0)
+    t2, s2 = c.request(0x0101, lc.encode_inquire([0x8006]), DEV, now=0.0)
+    sends = [s1, s2]
     assert [type(e) for e in sends] == [lc.Transmit, lc.Transmit]
     assert parse_frame(sends[0].data).seq == 1 and parse_frame(sends[1].data).seq == 2
     # an ACK with request 1's seq but request 2's cmd_id matches nothing
-    c.receive(ack_for(sends[0].data, cmd_id=0x0101), 0.1)
-    assert isinstance(c.drain()[0], lc.Unsolicited)
-    c.receive(ack_for(sends[1].data, data=lc.encode_inquire_ack(0, [(0x8006, b"\x01")])), 0.2)
-    c.receive(ack_for(sends[0].data), 0.3)
-    done = c.drain()
+    assert isinstance(c.feed(ack_for(sends[0].data, cmd_id=0x0101), 0.1)[0], lc.Unsolicited)
+    done = c.feed(ack_for(sends[1].data, data=lc.encode_inquire_ack(0, [(0x8006, b"\x01")])), 0.2)
+    done += c.feed(ack_for(sends[0].data), 0.3)
     assert [(type(e), e.token) for e in done] == [(lc.Completed, t2), (lc.Completed, t1)]
     assert c.pending == 0
     # a second copy of an ACK is unsolicited, never completes anything twice
-    c.receive(ack_for(sends[0].data), 0.4)
-    assert isinstance(c.drain()[0], lc.Unsolicited)
-    assert c.counters["acks"] == 2 and c.counters["unsolicited"] == 2
+    assert isinstance(c.feed(ack_for(sends[0].data), 0.4)[0], lc.Unsolicited)
+    assert c.counters()["acks"] == 2 and c.counters()["unsolicited"] == 2
 
 
 def test_client_timeout_retry_then_failure():
     c = ControlClient(timeout=1.0, retries=2)
-    tok = c.request(0x0100, b"\x00\x00\x00\x00", DEV, now=10.0)
-    first = c.drain()[0].data
-    c.poll(10.9)
-    assert c.drain() == []
-    c.poll(11.0)
-    (re1,) = c.drain()
+    tok, send = c.request(0x0100, b"\x00\x00\x00\x00", DEV, now=10.0)
+    first = send.data
+    assert c.poll(10.9) == []
+    (re1,) = c.poll(11.0)
     assert isinstance(re1, lc.Transmit) and re1.data == first  # same seq: a late ACK to try 1 counts
     assert c.next_deadline() == pytest.approx(12.0)
-    c.poll(12.0)
-    assert isinstance(c.drain()[0], lc.Transmit)
-    c.poll(13.0)
-    (fail,) = c.drain()
+    assert isinstance(c.poll(12.0)[0], lc.Transmit)
+    (fail,) = c.poll(13.0)
     assert isinstance(fail, lc.Failed) and fail.token == tok and fail.attempts == 3
     assert "no ACK after 3 attempt(s)" in fail.reason
-    assert c.counters["retries"] == 2 and c.counters["timeouts"] == 1
+    assert c.counters()["retries"] == 2 and c.counters()["timeouts"] == 1
     assert c.next_deadline() is None
 
 
 def test_client_late_ack_after_retry_completes():
     c = ControlClient(timeout=1.0, retries=2)
-    tok = c.request(0x0100, b"\x00\x00\x00\x00", DEV, now=0.0)
-    req = c.drain()[0].data
+    tok, send = c.request(0x0100, b"\x00\x00\x00\x00", DEV, now=0.0)
+    req = send.data
     c.poll(1.0)
-    c.drain()
-    c.receive(ack_for(req), 1.2)
-    (done,) = c.drain()
+    (done,) = c.feed(ack_for(req), 1.2)
     assert isinstance(done, lc.Completed) and done.token == tok and done.attempts == 2
 
 
 def test_client_counts_bad_frames_and_seq_wraps():
     c = ControlClient()
-    c.receive(b"\xaa" * 30, 0.0)
-    c.receive(b"", 0.0)
-    assert c.counters["bad_version"] == 1 and c.counters["bad_short"] == 1  # 0xAA 0xAA...: version 0xAA
+    assert c.feed(b"\xaa" * 30, 0.0) == [] and c.feed(b"", 0.0) == []
+    assert c.counters()["bad_version"] == 1 and c.counters()["bad_short"] == 1  # 0xAA 0xAA...: version 0xAA
     c.seq = 65534
     assert [c.next_seq() for _ in range(3)] == [65535, 1, 2]

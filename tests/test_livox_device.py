@@ -523,7 +523,7 @@ def test_feeder_is_deterministic_for_replay(run_dir):
         runs.append([codec_wire.encode(m) for s in subs for m in s.drain()])
         assert feed.foreign == 1
     assert runs[0] == runs[1]
-    assert len(runs[0]) == 2 + 25 - feed.decoder.counters["imu_warmup"]
+    assert len(runs[0]) == 2 + 25 - feed.decoder.counters()["imu_warmup"]
 
 
 # -- scout run ------------------------------------------------------------------------------------------

@@ -117,10 +117,10 @@ def test_round_trip_decoded_points_match_the_ray_cast():
     ranges, dirs = src.expected_ranges(0.0, 209)
     pk = src.point_packets(0.0, 209, 1, 0)
     dec = wire.LivoxDecoder()
+    msgs = []
     for i, p in enumerate(pk):
-        dec.feed(p, 10.0 + i * 0.00048)
-    dec.flush()
-    (cloud,) = [m for m in dec.drain() if isinstance(m, PointCloud)]
+        msgs += dec.feed(p, 10.0 + i * 0.00048)
+    (cloud,) = [m for m in msgs + dec.flush() if isinstance(m, PointCloud)]
     keep = ranges > 0
     assert cloud.xyz.shape[0] == int(keep.sum()) > 19_000
     # truth is the type-3 depth (mm, +-0.5 mm); the type-1 axes are mm too (norm +-0.87 mm)
@@ -200,7 +200,7 @@ async def _with_twin(opt: emu.EmulatorOptions, body):
 def test_ack_timeout_and_retry_against_the_twin():
     async def body(twin, ch, tr, got):
         await ch.write([(lc.KEY_PCL_DATA_TYPE, lc.u8(3))])  # first attempt ignored by the twin, retry answered
-        assert ch.client.counters["retries"] == 1 and ch.client.counters["acks"] == 1
+        assert ch.client.counters()["retries"] == 1 and ch.client.counters()["acks"] == 1
         assert twin.state.value(lc.KEY_PCL_DATA_TYPE) == 3
         assert twin.state.counters["ignored"] == 1
         return True

@@ -55,8 +55,7 @@ def _imu_stamps(stall: Tuple[float, float]) -> np.ndarray:
             data = hand_packet(0, imu_body, udp_cnt=i & 0xFFFF, ts=ts, time_interval=0, time_type=ttype)
         else:
             data = hand_packet(1, pts_body, udp_cnt=i & 0xFFFF, ts=ts, time_type=ttype)
-        dec.feed(data, recv(t) + HOST)
-        out += dec.drain()
+        out += dec.feed(data, recv(t) + HOST)
     return np.array([m.stamp for m in out if isinstance(m, ImuSample)])
 
 

@@ -30,8 +30,7 @@ def triple(a: Sequence[int], g: Sequence[int], r: Sequence[int], t: int = 0) -> 
 
 def decode_all(data: bytes, recv: float = 1.0, baud: int = 115200) -> Tuple[List[ImuSample], c.Wt61cDecoder]:
     d = c.Wt61cDecoder(baud=baud)
-    d.feed(data, recv)
-    return d.take(), d
+    return d.feed(data, recv), d
 
 
 # -- known values -------------------------------------------------------------------------------
@@ -149,8 +148,7 @@ def test_reset_forgets_partial_frame_and_triple() -> None:
     t = triple((1, 1, 1), (2, 2, 2), (3, 3, 3))
     d.feed(t[:27], 0.0)  # acc + gyro + 5 bytes of angle
     d.reset()  # reconnect: the rest of this reading is gone
-    d.feed(t[27:] + t, 1.0)
-    assert len(d.take()) == 1
+    assert len(d.feed(t[27:] + t, 1.0)) == 1
     assert d.incomplete_triples == 1
 
 
@@ -161,29 +159,26 @@ def test_stamp_is_last_byte_time_minus_transmission_time() -> None:
     bt = 10 / 115200
     t = triple((1, 1, 1), (2, 2, 2), (3, 3, 3))
     d = c.Wt61cDecoder(baud=115200)
-    d.feed(t, 5.0)
-    (s,) = d.take()
+    (s,) = d.feed(t, 5.0)
     assert s.recv == 5.0
     assert s.stamp == pytest.approx(5.0 - 33 * bt)
     # Three readings in one read (a busy loop): each earlier one ended earlier on the line.
-    d.feed(t + bytes(4) + t + t, 6.0)
-    ss = d.take()
+    ss = d.feed(t + bytes(4) + t + t, 6.0)
     assert [x.recv for x in ss] == [6.0] * 3
     assert ss[2].stamp == pytest.approx(6.0 - 33 * bt)
     assert ss[1].stamp == pytest.approx(6.0 - 33 * bt - 33 * bt)
     assert ss[0].stamp == pytest.approx(6.0 - 33 * bt - 70 * bt)
     # 9600 baud: 12× longer on the line.
     d9 = c.Wt61cDecoder(baud=9600)
-    d9.feed(t, 1.0)
-    assert d9.take()[0].stamp == pytest.approx(1.0 - 33 * 10 / 9600)
+    assert d9.feed(t, 1.0)[0].stamp == pytest.approx(1.0 - 33 * 10 / 9600)
 
 
 def test_stamps_never_go_backwards() -> None:
     d = c.Wt61cDecoder()
     t = triple((1, 1, 1), (2, 2, 2), (3, 3, 3))
-    d.feed(t * 50, 1.0)  # a big backlog read at 1.0 ...
-    d.feed(t, 0.9)  # ... then a read whose clock reading is earlier (cannot be: clamp)
-    st_ = [s.stamp for s in d.take()]
+    out = d.feed(t * 50, 1.0)  # a big backlog read at 1.0 ...
+    out += d.feed(t, 0.9)  # ... then a read whose clock reading is earlier (cannot be: clamp)
+    st_ = [s.stamp for s in out]
     assert all(b >= a for a, b in zip(st_, st_[1:]))
 
 
@@ -232,11 +227,11 @@ def test_real_jy61_capture(shared_data: Path) -> None:
     rng = random.Random(7)
     d2 = c.Wt61cDecoder()
     i = 0
+    s2 = []
     while i < len(data):
         k = rng.randint(1, 300)
-        d2.feed(data[i : i + k], 1.0)
+        s2 += d2.feed(data[i : i + k], 1.0)
         i += k
-    s2 = d2.take()
     assert [(s.accel, s.gyro, s.device_rpy) for s in s2] == [(s.accel, s.gyro, s.device_rpy) for s in samples]
 
 
@@ -264,7 +259,6 @@ def test_any_bytes_any_chunking_never_raises_and_accounts_every_byte(data: bytes
     d = c.Wt61cDecoder()
     for i, ch in enumerate(_chunks(data, cuts)):
         d.feed(ch, float(i))
-    d.take()
     p = d.parser
     assert p.frames_ok * 11 + p.junk_bytes + p.pending == len(data)
     assert p.pending <= 10
@@ -309,11 +303,11 @@ def test_frames_survive_junk_with_false_headers(frames: list, junk: List[bytes])
 def test_chunking_does_not_change_output(noise: bytes, frames: list, cuts: List[int]) -> None:
     data = noise[: len(noise) // 2] + b"".join(frame(*f) for f in frames) + noise[len(noise) // 2 :]
     whole = c.Wt61cDecoder()
-    whole.feed(data, 1.0)
+    a = whole.feed(data, 1.0)
     parts = c.Wt61cDecoder()
+    b = []
     for ch in _chunks(data, cuts):
-        parts.feed(ch, 1.0)
-    a, b = whole.take(), parts.take()
+        b += parts.feed(ch, 1.0)
     assert [(s.accel, s.gyro, s.device_rpy, s.temperature) for s in a] == [
         (s.accel, s.gyro, s.device_rpy, s.temperature) for s in b
     ]

@@ -48,9 +48,8 @@ async def _scenario(path: str, t0: float, seconds: float, block: float, period: 
     dec = Wt61cDecoder("bench", "imu_link", 115200)
 
     def on_data(data: bytes, recv: float) -> None:
-        if dec.feed(data, recv):
-            for s in dec.take():
-                bus.publish("imu", s)
+        for s in dec.feed(data, recv):
+            bus.publish("imu", s)
 
     link = SerialLink(path, 115200, on_data, silence_timeout=1.0)
     sub = bus.subscribe("imu", "consumer", depth=4, policy="latest")

@@ -150,9 +150,8 @@ class Handheld2D:
         t = self.t
         c0 = time.process_time()
         if kind == "imu":
-            if self.imu_dec.feed(data, recv):
-                for s in self.imu_dec.take():
-                    self.imu_ctx.publish("imu", s)
+            for s in self.imu_dec.feed(data, recv):
+                self.imu_ctx.publish("imu", s)
         else:
             self.lidar_feed(data, recv, "")
         c1 = time.process_time()
@@ -256,7 +255,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             "grid_scans": last.mapper.grid.stats.scans,
             "scans_without_gyro_cover": last.held,
             "obstacle_levels": last.levels,
-            "lakibeam": last.lidar_feed.assembler.stats(),
+            "lakibeam": last.lidar_feed.assembler.counters(),
         },
         "accuracy_vs_walk": _accuracy(last, sc),
         "generate_s (not timed)": round(gen_s, 2),

@@ -76,7 +76,6 @@ def bench_decode() -> Dict[str, Any]:
         t0 = time.perf_counter()
         for i in range(0, len(lines), 64):
             p.feed(lines[i : i + 64], 0.0)
-            p.events()
         best = min(best, time.perf_counter() - t0)
     rate = n_lines / best
     # At 115200 baud 8N1 the line carries 11520 bytes/s; a ~15-byte reply line -> ~770 lines/s.

@@ -331,8 +331,7 @@ class ReplyFeeder:
 
     def __call__(self, data: bytes, recv: float, source: str = "") -> List[codec.Event]:
         self.ctx.raw(data, recv, source)
-        self.parser.feed(data, recv)
-        evs = self.parser.events()
+        evs = self.parser.feed(data, recv)
         if evs:
             self.ctx.health.seen(recv, len(evs))
         self.ctx.health.set_counters(self.parser.counters())

@@ -139,12 +139,10 @@ def decode(args: argparse.Namespace) -> int:
             n += 1
     except BrokenPipeError:  # `| head`: stop quietly
         return 0
-    except Exception as e:  # noqa: BLE001 - a damaged file must give a message, not a traceback
-        if isinstance(e, pcap.PcapError):
-            print(f"scout decode lakibeam: {e}", file=sys.stderr)
-            return 2
-        raise
-    st = asm.stats()
+    except pcap.PcapError as e:  # a damaged file must give a message, not a traceback
+        print(f"scout decode lakibeam: {e}", file=sys.stderr)
+        return 2
+    st = asm.counters()
     summary.update(
         {
             "scans": n,

@@ -135,7 +135,7 @@ class _Driver:
         self._silent_reported = False
 
     def counters(self) -> Dict[str, int]:
-        out = dict(self.feed.assembler.stats())
+        out = dict(self.feed.assembler.counters())
         if self.link is not None:
             for k, v in self.link.stats().items():
                 out[f"udp_{k}"] = int(v)
@@ -152,7 +152,7 @@ class _Driver:
             "measured_frequency_hz": None if math.isnan(a.measured_hz) else round(a.measured_hz, 3),
             "beams": a.n,
             "latency_ms": self.latency.summary(1e3),
-            "rejections": lk.describe_rejections(a.stats()),
+            "rejections": lk.describe_rejections(a.counters()),
             "http": {"state": self.http_state, "warnings": list(self.http_warnings), "overview": self.overview},
         }
 

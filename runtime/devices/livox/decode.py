@@ -108,8 +108,7 @@ def decode(args: argparse.Namespace) -> int:
                 dec = decoders.get(ip)
                 if dec is None:
                     dec = decoders[ip] = codec.LivoxDecoder(ip or "livox", frame_period=args.frame_period)
-                dec.feed(payload, recv)
-                for m in dec.drain():
+                for m in dec.feed(payload, recv):
                     if isinstance(m, PointCloud):
                         emit(frame_obj(src, m))
                 continue
@@ -140,21 +139,18 @@ def decode(args: argparse.Namespace) -> int:
                     o["xyz_refl_tag"] = _points_json(p.xyz, p.reflectivity, p.tag)
             emit(o)
         for ip, dec in decoders.items():
-            dec.flush()
-            for m in dec.drain():
+            for m in dec.flush():
                 if isinstance(m, PointCloud):
                     emit(frame_obj(ip, m))
     except OSError as e:
         print(f"scout decode livox: {e}", file=sys.stderr)
         return 1
-    except Exception as e:  # pcap.PcapError and the like: a clean message, not a traceback
-        if isinstance(e, pcap.PcapError):
-            print(f"scout decode livox: {args.input}: {e}", file=sys.stderr)
-            return 1
-        raise
+    except pcap.PcapError as e:  # a damaged capture: a clean message, not a traceback
+        print(f"scout decode livox: {args.input}: {e}", file=sys.stderr)
+        return 1
     summary: Dict[str, Any] = {"output_objects": n_out, "control_frames": controls, "rejected": rejected}
     for ip, dec in decoders.items():
-        summary.setdefault("streams", {})[ip or "raw"] = {k: v for k, v in dec.stats().items() if v}
+        summary.setdefault("streams", {})[ip or "raw"] = {k: v for k, v in dec.counters().items() if v}
     if "pcap" in stats:
         summary["pcap"] = stats["pcap"].as_dict()
     if "raw_skipped_bytes" in stats:

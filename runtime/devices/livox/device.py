@@ -221,7 +221,7 @@ class _Live:
 
     # status ------------------------------------------------------------------------------------
     def stats(self) -> Dict[str, int]:
-        out: Dict[str, int] = dict(self.pipe.decoder.stats())
+        out: Dict[str, int] = self.pipe.decoder.counters()
         out["foreign"] = self.pipe.foreign
         if self.point is not None:
             s = self.point.link.stats()
@@ -233,7 +233,7 @@ class _Live:
             out["foreign"] += self.imu.foreign
             out["imu_kernel_drops"] = self.imu.link.stats()["kernel_drops"]
         if self.channel is not None:
-            for k, v in self.channel.client.counters.items():
+            for k, v in self.channel.client.counters().items():
                 out[f"control_{k}"] = v
         out.update(self.counters)
         return out

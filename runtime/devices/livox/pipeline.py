@@ -3,8 +3,7 @@
 
 from __future__ import annotations
 
-import math
-from typing import Optional
+from typing import Any, List, Optional
 
 from drivers import livox as codec
 from runtime.devices.base import DeviceContext
@@ -40,8 +39,12 @@ class Pipeline:
         self.publish_imu = cfg.imu
         self.device_ip: Optional[str] = cfg.device_ip or None
         self.foreign = 0
-        self.last_data = -math.inf
         self.frames_published = 0
+
+    @property
+    def last_data(self) -> float:
+        """Receive time of the newest accepted data packet (-inf before the first)."""
+        return self.decoder.last_packet
 
     def __call__(self, data: bytes, recv: float, source: str = "") -> None:
         ctx = self.ctx
@@ -49,14 +52,9 @@ class Pipeline:
         if source and self.device_ip is not None and source.rsplit(":", 1)[0] != self.device_ip:
             self.foreign += 1
             return
-        if self.decoder.feed(data, recv):
-            self.last_data = recv
-        self._publish()
+        self._publish(self.decoder.feed(data, recv))
 
-    def _publish(self) -> None:
-        out = self.decoder.drain()
-        if not out:
-            return
+    def _publish(self, out: List[Any]) -> None:
         ctx = self.ctx
         for m in out:
             if isinstance(m, ImuSample):
@@ -70,12 +68,10 @@ class Pipeline:
                 ctx.health.count(f"notice_{m.kind}")
 
     def poll(self, now: float) -> None:
-        self.decoder.poll(now)
-        self._publish()
+        self._publish(self.decoder.poll(now))
 
     def flush(self) -> None:
-        self.decoder.flush()
-        self._publish()
+        self._publish(self.decoder.flush())
 
 
 def feeder(ctx: DeviceContext) -> Pipeline:

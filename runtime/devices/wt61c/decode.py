@@ -50,8 +50,7 @@ def decode(args: argparse.Namespace) -> int:
     dumps = json.dumps
     for i in range(0, len(data), chunk):
         part = data[i : i + chunk]
-        dec.feed(part, (i + len(part)) * bt)
-        for s in dec.take():
+        for s in dec.feed(part, (i + len(part)) * bt):
             if args.rate > 0:
                 s = msgspec.structs.replace(s, stamp=n / args.rate)
             n += 1
@@ -103,7 +102,6 @@ def bench_decode() -> Dict[str, Any]:
         t0 = time.perf_counter()
         for i, c in enumerate(chunks):
             dec.feed(c, i * 1e-3)
-            dec.take()
         times.append(time.perf_counter() - t0)
         frames = dec.parser.frames_ok
         assert dec.triples == 20000

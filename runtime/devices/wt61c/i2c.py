@@ -23,7 +23,7 @@ class I2cImu(_Publisher):
     def __init__(self, ctx: DeviceContext, cfg: WitI2cConfig, bus_factory: Any = None) -> None:
         super().__init__(ctx, cfg)
         self.cfg = cfg
-        self._last_stamp = -math.inf
+        self.decoder = wit_i2c.WitI2cDecoder(ctx.name, self.frame_id)
         self.transport = wit_i2c.WitI2cTransport(
             cfg.bus,
             cfg.address,
@@ -39,9 +39,8 @@ class I2cImu(_Publisher):
 
     def _on_block(self, block: bytes, stamp: float, recv: float) -> None:
         self.ctx.raw(block, recv, source=f"i2c-{self.cfg.bus}:{self.cfg.address:#04x}")
-        stamp = max(stamp, self._last_stamp)
-        self._last_stamp = stamp
-        self.publish(wit_i2c.decode_block(block, stamp, recv, self.ctx.name, self.frame_id))
+        for s in self.decoder.feed(block, recv, stamp):
+            self.publish(s)
 
     async def run(self) -> None:
         async def counters() -> None:

@@ -42,9 +42,8 @@ class SerialImu(_Publisher):
 
     def _on_data(self, data: bytes, recv: float) -> None:
         self.ctx.raw(data, recv)
-        if self.decoder.feed(data, recv):
-            for s in self.decoder.take():
-                self.publish(s)
+        for s in self.decoder.feed(data, recv):
+            self.publish(s)
 
     def _on_connect(self) -> None:
         self.decoder.reset()
