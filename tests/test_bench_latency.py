@@ -12,7 +12,8 @@ import numpy as np
 
 from runtime.bench import _common as common
 from runtime.bench import latency
-from runtime.emulators.livox import IMU_PERIOD_NS, PACKET_PERIOD_NS, EmulatorOptions
+from runtime.emulators.livox.geometry import IMU_PERIOD_NS, PACKET_PERIOD_NS
+from runtime.emulators.livox.state import EmulatorOptions
 from tests.conftest import run_async
 
 

@@ -25,7 +25,10 @@ from runtime.devices.livox import decode as dev_decode
 from runtime.devices.livox import device as dev
 from runtime.devices.livox import ports as dev_ports
 from runtime.devices.livox import twin as dev_twin
-from runtime.emulators import livox as emu
+from runtime.emulators.livox.emulator import LivoxEmulator
+from runtime.emulators.livox.geometry import PACKET_PERIOD_NS
+from runtime.emulators.livox.packets import PacketSource
+from runtime.emulators.livox.state import EmulatorOptions
 from runtime.messages import ImuSample, PointCloud
 from tests.conftest import REPO, run_async
 
@@ -44,7 +47,7 @@ def make_cfg(run_dir: Path, devices: Dict[str, Dict[str, Any]]) -> Any:
 
 
 #: Point packets in one 0.1 s frame (96 points every 480 µs: ~2083 packets/s, 200 000 points/s).
-PER_FRAME = 0.1 / (emu.PACKET_PERIOD_NS * 1e-9)
+PER_FRAME = 0.1 / (PACKET_PERIOD_NS * 1e-9)
 
 
 class StopAndDrain:
@@ -299,7 +302,7 @@ def test_a_twin_streams_only_while_its_route_on_the_shared_ports_exists(run_dir,
         muxes = [m for m in dev_ports._MUXES.values() if m.key[1] in (ports["port"], ports["imu_port"])]
         return len(muxes) == 2 and all(ip in m.routes for m in muxes)
 
-    start, stop = emu.LivoxEmulator.start, emu.LivoxEmulator.stop
+    start, stop = LivoxEmulator.start, LivoxEmulator.stop
 
     async def checked_start(self: Any) -> None:
         seen.append(("start", self.opt.device_ip, routed(self.opt.device_ip)))
@@ -310,8 +313,8 @@ def test_a_twin_streams_only_while_its_route_on_the_shared_ports_exists(run_dir,
             seen.append(("stop", self.opt.device_ip, routed(self.opt.device_ip)))
         await stop(self)
 
-    monkeypatch.setattr(emu.LivoxEmulator, "start", checked_start)
-    monkeypatch.setattr(emu.LivoxEmulator, "stop", checked_stop)
+    monkeypatch.setattr(LivoxEmulator, "start", checked_start)
+    monkeypatch.setattr(LivoxEmulator, "stop", checked_stop)
     cfg = make_cfg(
         run_dir,
         {
@@ -412,7 +415,7 @@ def capture_packets() -> Tuple[List[bytes], List[bytes]]:
         def pose_at(self, t):
             return (8.25, 9.3, 0.3)
 
-    src = emu.PacketSource(emu.EmulatorOptions(range_noise=0.0), World.default(), Still())
+    src = PacketSource(EmulatorOptions(range_noise=0.0), World.default(), Still())
     pts = src.point_packets(0.0, 250, 1, 0)
     imu = [src.imu_packet(k * 0.005) for k in range(25)]
     return pts, imu

@@ -12,7 +12,10 @@ import pytest
 
 from drivers import livox as wire
 from drivers import livox_control as lc
-from runtime.emulators import livox as emu
+from runtime.emulators.livox.emulator import LivoxEmulator
+from runtime.emulators.livox.geometry import Caster3D, ScanPattern
+from runtime.emulators.livox.packets import PacketSource
+from runtime.emulators.livox.state import EmulatorOptions, Faults
 from runtime.messages import PointCloud
 from runtime.sim.world import World
 from tests.conftest import run_async
@@ -40,7 +43,7 @@ def box_world(height: float = 2.5) -> World:
 
 def test_caster_matches_2d_raycast_for_level_rays():
     world = World.default()
-    caster = emu.Caster3D.from_world(world)
+    caster = Caster3D.from_world(world)
     origin = np.array([8.25, 9.3, 1.0])
     ang = np.linspace(0, 2 * np.pi, 36000, endpoint=False)
     dirs = np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)])
@@ -55,7 +58,7 @@ def test_caster_matches_2d_raycast_for_level_rays():
 
 
 def test_caster_floor_ceiling_and_low_furniture():
-    caster = emu.Caster3D.from_world(box_world(2.5))
+    caster = Caster3D.from_world(box_world(2.5))
     o = np.array([[2.0, 2.5, 1.0]] * 4)
     e = np.radians([-30.0, 40.0, 0.0, -5.0])
     d = np.column_stack([np.cos(e), np.zeros(4), np.sin(e)])
@@ -76,7 +79,7 @@ def test_caster_floor_ceiling_and_low_furniture():
 
 def test_pattern_fov_and_non_repetition():
     n = np.arange(20_000 * 2, dtype=np.int64)  # two revolutions
-    theta, phi = emu.ScanPattern(False).angles(n)
+    theta, phi = ScanPattern(False).angles(n)
     elev = 90.0 - theta / 100.0
     assert elev.min() >= -7.0 - 1e-9 and elev.max() <= 52.0 + 1e-9
     assert elev.min() < -6.5 and elev.max() > 51.5
@@ -85,7 +88,7 @@ def test_pattern_fov_and_non_repetition():
     assert hist.min() > 0.8 * hist.mean()  # one frame covers the full 360°
     first, second = np.stack([theta[:20_000], phi[:20_000]]), np.stack([theta[20_000:], phi[20_000:]])
     assert np.mean(np.all(first == second, axis=0)) < 0.05  # non-repetitive
-    t_r, p_r = emu.ScanPattern(True).angles(n)
+    t_r, p_r = ScanPattern(True).angles(n)
     assert np.array_equal(t_r[:20_000], t_r[20_000:]) and np.array_equal(p_r[:20_000], p_r[20_000:])
 
 
@@ -94,7 +97,7 @@ def test_pattern_fov_and_non_repetition():
 
 @pytest.mark.parametrize("data_type,length", [(1, 1380), (2, 804), (3, 996)])
 def test_packets_are_byte_exact(data_type, length):
-    src = emu.PacketSource(emu.EmulatorOptions(), box_world(), StaticPose(3.0, 3.0, 0.2))
+    src = PacketSource(EmulatorOptions(), box_world(), StaticPose(3.0, 3.0, 0.2))
     pk = src.point_packets(1.0, 5, data_type, 0)
     hs = [wire.parse_header(p) for p in pk]
     assert [len(p) for p in pk] == [length] * 5
@@ -112,8 +115,8 @@ def test_packets_are_byte_exact(data_type, length):
 
 
 def test_round_trip_decoded_points_match_the_ray_cast():
-    opt = emu.EmulatorOptions(range_noise=0.0, base_height=0.5)
-    src = emu.PacketSource(opt, World.default(), StaticPose(8.25, 9.3, 0.7))
+    opt = EmulatorOptions(range_noise=0.0, base_height=0.5)
+    src = PacketSource(opt, World.default(), StaticPose(8.25, 9.3, 0.7))
     ranges, dirs = src.expected_ranges(0.0, 209)
     pk = src.point_packets(0.0, 209, 1, 0)
     dec = wire.LivoxDecoder()
@@ -135,7 +138,7 @@ def test_noise_and_imu_follow_the_pose_source():
         def pose_at(self, t):
             return (5.0, 3.0, 0.5 * t)  # 0.5 rad/s on the spot
 
-    src = emu.PacketSource(emu.EmulatorOptions(gyro_noise=0.0, accel_noise=0.0), box_world(), Turning())
+    src = PacketSource(EmulatorOptions(gyro_noise=0.0, accel_noise=0.0), box_world(), Turning())
     p = wire.decode_packet(src.imu_packet(2.0))
     np.testing.assert_allclose(p.gyro, (0, 0, 0.5), atol=1e-6)
 
@@ -145,7 +148,7 @@ def test_a_backlog_goes_out_over_several_steps_when_bursts_are_capped():
     loop runs between them) and together exactly what one uncapped step sends."""
 
     def twin():
-        t = emu.LivoxEmulator(emu.EmulatorOptions(), StaticPose(3.0, 3.0, 0.0), world=box_world())
+        t = LivoxEmulator(EmulatorOptions(), StaticPose(3.0, 3.0, 0.0), world=box_world())
         sent = []
         t._emit = lambda kind, pkt, dest, delay: sent.append(kind)  # no sockets: count what leaves
         t.state.points_enabled = lambda now: True
@@ -169,8 +172,8 @@ def test_a_backlog_goes_out_over_several_steps_when_bursts_are_capped():
 # -- control over loopback --------------------------------------------------------------------------------
 
 
-async def _with_twin(opt: emu.EmulatorOptions, body):
-    twin = emu.LivoxEmulator(opt, StaticPose(3.0, 3.0, 0.0), world=box_world())
+async def _with_twin(opt: EmulatorOptions, body):
+    twin = LivoxEmulator(opt, StaticPose(3.0, 3.0, 0.0), world=box_world())
     await twin.start()
     loop = asyncio.get_running_loop()
     got: asyncio.Queue = asyncio.Queue()
@@ -205,7 +208,7 @@ def test_ack_timeout_and_retry_against_the_twin():
         assert twin.state.counters["ignored"] == 1
         return True
 
-    assert run_async(_with_twin(emu.EmulatorOptions(device_ip="127.0.0.61", discovery_port=0, faults=emu.Faults(drop_requests=1)), body))
+    assert run_async(_with_twin(EmulatorOptions(device_ip="127.0.0.61", discovery_port=0, faults=Faults(drop_requests=1)), body))
 
 
 def test_ack_timeout_gives_up_after_retries():
@@ -218,7 +221,7 @@ def test_ack_timeout_gives_up_after_retries():
         assert twin.state.counters["requests"] == 3  # the retries really went out
         return True
 
-    assert run_async(_with_twin(emu.EmulatorOptions(device_ip="127.0.0.62", discovery_port=0, faults=emu.Faults(mute_control=True)), body))
+    assert run_async(_with_twin(EmulatorOptions(device_ip="127.0.0.62", discovery_port=0, faults=Faults(mute_control=True)), body))
 
 
 def test_rejections_name_the_key_and_code():
@@ -238,7 +241,7 @@ def test_rejections_name_the_key_and_code():
         assert text["point_data_host_ipcfg"]["lidar_port"] == 56300
         return True
 
-    assert run_async(_with_twin(emu.EmulatorOptions(device_ip="127.0.0.63", discovery_port=0), body))
+    assert run_async(_with_twin(EmulatorOptions(device_ip="127.0.0.63", discovery_port=0), body))
 
 
 def test_discovery_and_host_config_redirect_the_stream():
@@ -286,4 +289,4 @@ def test_discovery_and_host_config_redirect_the_stream():
             rtr.close()
         return True
 
-    assert run_async(_with_twin(emu.EmulatorOptions(device_ip="127.0.0.64", discovery_port=56000), body))
+    assert run_async(_with_twin(EmulatorOptions(device_ip="127.0.0.64", discovery_port=56000), body))

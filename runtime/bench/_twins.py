@@ -99,15 +99,16 @@ async def _main(args: argparse.Namespace) -> Dict[str, Any]:
 
         stoppers.append(_stop_lidar)
     if args.livox:
-        from runtime.emulators import livox as lv
+        from runtime.emulators.livox.emulator import LivoxEmulator
+        from runtime.emulators.livox.state import EmulatorOptions
 
         # host ports 0: silent until the driver's control start-up says where to send (never onto the
         # default 56301/56401 of whatever else runs on this machine)
-        opt = lv.EmulatorOptions(
+        opt = EmulatorOptions(
             device_ip=args.livox, host_ip="127.0.0.1", host_point_port=0, host_imu_port=0, host_state_port=0,
             discovery_port=0, mount_xyz=(0.0, 0.0, 0.25), base_height=0.1, seed=args.seed,
         )
-        mid = lv.LivoxEmulator(opt, sc, world=sc.world, clock=sc.now)
+        mid = LivoxEmulator(opt, sc, world=sc.world, clock=sc.now)
         await mid.start()
         endpoints["livox"] = {"ip": args.livox}
         stats["livox"] = mid.stats

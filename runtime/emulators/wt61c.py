@@ -21,6 +21,7 @@ tested against.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import collections
 import logging
@@ -32,6 +33,7 @@ from typing import Any, Callable, Deque, Dict, List, Optional, Protocol, Sequenc
 
 from drivers import wt61c as codec
 from runtime.emulators.pty import PtyPort
+from runtime.loop import run as run_loop
 
 log = logging.getLogger("scout.emulator.wt61c")
 
@@ -391,10 +393,6 @@ class YawClockMotion:
 def main(argv: Optional[List[str]] = None) -> int:
     """``python -m runtime.emulators.wt61c --port PATH``: a stand-alone WT61C twin in its own process
     (benchmarks and manual tests: a device that keeps sending while Scout's loop is busy)."""
-    import argparse
-
-    from runtime.loop import run as run_loop
-
     p = argparse.ArgumentParser(prog="python -m runtime.emulators.wt61c", description=main.__doc__)
     p.add_argument("--port", required=True, help="symlink path to create for the pty slave")
     p.add_argument("--baud", type=int, default=115200, choices=[9600, 115200])

@@ -9,7 +9,8 @@ from typing import Any, Dict, Optional
 from drivers import livox_control as lc
 from runtime.devices.base import DeviceContext
 from runtime.devices.contract import DeviceType, Feed
-from runtime.emulators import livox as emu
+from runtime.emulators.livox.emulator import LivoxEmulator
+from runtime.emulators.livox.state import EmulatorOptions, Faults
 from runtime.sim.scenario import scenario_for
 
 from .config import LivoxEmulatorConfig
@@ -20,7 +21,7 @@ from .pipeline import feeder
 
 
 def emulator_options(cfg: LivoxEmulatorConfig) -> Any:
-    return emu.EmulatorOptions(
+    return EmulatorOptions(
         device_ip=cfg.device_ip,
         cmd_port=cfg.lidar_cmd_port,
         point_port=cfg.lidar_point_port,
@@ -41,7 +42,7 @@ def emulator_options(cfg: LivoxEmulatorConfig) -> Any:
         ceiling=cfg.ceiling or None,
         range_noise=cfg.range_noise,
         ptp_after=cfg.ptp_after or None,
-        faults=emu.Faults(
+        faults=Faults(
             loss=cfg.loss,
             reorder=cfg.reorder,
             duplicate=cfg.duplicate,
@@ -56,7 +57,7 @@ def emulator_options(cfg: LivoxEmulatorConfig) -> Any:
 async def _run_emulator(ctx: DeviceContext) -> None:
     cfg: LivoxEmulatorConfig = ctx.config  # type: ignore[assignment]
     sc = scenario_for(ctx.app)
-    twin = emu.LivoxEmulator(emulator_options(cfg), sc, world=sc.world, clock=sc.now)
+    twin = LivoxEmulator(emulator_options(cfg), sc, world=sc.world, clock=sc.now)
 
     async def start() -> None:
         # after the driver's sockets are routed: a sensor on a shared port streaming before its
