@@ -9,13 +9,16 @@ calibration (recorded only). A read at another address raises ``OSError`` (no AC
 nothing there; :meth:`WitI2cBusEmulator.unplug` makes every transaction fail that way.
 
 The device updates its registers at ``update_rate`` (as the real one does at its output rate): reads
-between updates return the same block, which the transport counts as repeats.
+between updates return the same block, which the transport counts as repeats. White noise on the
+accelerometer and gyro (``noise``, as the MPU6050 behind it has) makes consecutive updates differ even at
+rest, as on hardware; without it a device at rest would look frozen to the transport.
 """
 
 from __future__ import annotations
 
 import errno
 import math
+import random
 import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
@@ -37,12 +40,20 @@ class WitI2cBusEmulator:
         update_rate: float = 200.0,
         clock: Callable[[], float] = time.monotonic,
         gyro_bias: Vec3 = (0.0, 0.0, 0.0),
+        noise: bool = True,
+        seed: int = 0,
+        accel_noise: float = 0.01,
+        gyro_noise: float = math.radians(0.05),
     ) -> None:
         self.motion = motion
         self.address = address
         self.period = 1.0 / update_rate
         self.clock = clock
         self.gyro_bias = gyro_bias
+        self.accel_noise = accel_noise if noise else 0.0
+        self.gyro_noise = gyro_noise if noise else 0.0
+        self._rng = random.Random(seed)
+        self._cache: Tuple[float, bytes] = (math.nan, b"")
         self.yaw_offset = 0.0
         self.unlocked = False
         self.calibrating = False
@@ -67,9 +78,16 @@ class WitI2cBusEmulator:
     def block(self) -> bytes:
         """The register block as of now (quantised to the device's update grid)."""
         t = math.floor(self.clock() / self.period) * self.period
+        if t == self._cache[0]:
+            return self._cache[1]
         f, g, rpy = self.motion(t)
-        gyro = (g[0] + self.gyro_bias[0], g[1] + self.gyro_bias[1], g[2] + self.gyro_bias[2])
-        return wit_i2c.encode_block(f, gyro, (rpy[0], rpy[1], rpy[2] - self.yaw_offset))
+        gauss = self._rng.gauss
+        an, gn, b = self.accel_noise, self.gyro_noise, self.gyro_bias
+        accel = tuple(f[i] + gauss(0.0, an) for i in range(3)) if an > 0 else f
+        gyro = tuple(g[i] + b[i] + (gauss(0.0, gn) if gn > 0 else 0.0) for i in range(3))
+        block = wit_i2c.encode_block(accel, gyro, (rpy[0], rpy[1], rpy[2] - self.yaw_offset))
+        self._cache = (t, block)
+        return block
 
     def write(self, reg: int, value: int) -> None:
         with self._lock:

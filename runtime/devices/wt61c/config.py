@@ -123,4 +123,6 @@ class WitI2cEmulatorConfig(WitI2cConfig, frozen=True, kw_only=True, tag="wit-i2c
         doc("motion source: the shared [sim] scenario, or the built-in 30 s script (rest, turns, roll)"),
     ] = "scenario"
     update_rate: Annotated[float, doc("how often the emulated device updates its registers", "Hz", gt=0, le=1000)] = 200.0
+    noise: Annotated[bool, doc("add white sensor noise (without it a device at rest repeats its block)")] = True
+    seed: Annotated[int, doc("random seed of the noise")] = 0
     calibration_time: Annotated[float, doc("how long the device calibrates after imu.calibrate", "s", gt=0, le=30)] = 0.2

@@ -117,9 +117,16 @@ def make_i2c_emulator(ctx: DeviceContext, cfg: WitI2cEmulatorConfig) -> WitI2cBu
     """The fake bus, moved by the scenario (host time -> simulated time) or the built-in script."""
     if cfg.motion == "scenario":
         sc = scenario_for(ctx.app)
-        motion = lambda t: sc.motion_at((t - sc.t0) * sc.speed)  # noqa: E731
-        return WitI2cBusEmulator(motion, cfg.address, cfg.update_rate)
-    return WitI2cBusEmulator(scripted_motion(), cfg.address, cfg.update_rate)
+
+        def motion(t: float) -> Any:
+            # rates per host second (x speed), so host-time integration matches the scenario, as the
+            # WT61C twin's gyro_scale does
+            f, g, rpy = sc.motion_at((t - sc.t0) * sc.speed)
+            return f, tuple(v * sc.speed for v in g), rpy
+
+    else:
+        motion = scripted_motion()
+    return WitI2cBusEmulator(motion, cfg.address, cfg.update_rate, noise=cfg.noise, seed=cfg.seed)
 
 
 class WitI2cTwin(DeviceType):
