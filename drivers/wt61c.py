@@ -289,14 +289,19 @@ class Wt61cDecoder:
         self._partial = False
 
     def counters(self) -> Dict[str, int]:
-        """Rejection and progress counters for status and ``scout decode``'s summary."""
+        """Rejection and progress counters for status and ``scout decode``'s summary.
+
+        ``junk_bytes`` are the bytes outside valid frames that are not 0x00 filler (noise, broken
+        frames); ``zero_filler_bytes`` the 0x00 bytes between frames (the WitMotion demo buffer's
+        filler, harmless), so a healthy stream with filler shows no junk.
+        """
         p = self.parser
         return {
             "frames_ok": p.frames_ok,
             "checksum_failures": p.checksum_failures,
             "bad_type": p.bad_type,
-            "junk_bytes": p.junk_bytes,
-            "zero_bytes": p.zero_bytes,
+            "junk_bytes": p.junk_bytes - p.zero_bytes,
+            "zero_filler_bytes": p.zero_bytes,
             "triples": self.triples,
             "incomplete_triples": self.incomplete_triples,
             "other_frames": self.other_frames,

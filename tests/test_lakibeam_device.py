@@ -348,3 +348,46 @@ def test_bench_decode_reports_throughput() -> None:
     assert res["line_rate_packets_per_s"] == 562.5 and res["packets_per_s"] > 0 and res["scans"] >= 55
     # the figure is rounded to 2 decimals: on a slow (loaded) machine a small multiple is off by up to 0.005
     assert res["multiple_of_line_rate"] == pytest.approx(res["packets_per_s"] / 562.5, abs=0.005 + 1e-9)
+
+
+def test_decode_of_bytes_that_are_no_lakibeam_payload_reports_them(tmp_path: Path) -> None:
+    """issue 14: a file of other bytes said "0 scans, rejected: none" although every byte was rejected."""
+    path = tmp_path / "other.bin"
+    path.write_bytes(bytes(range(256)) * 20)
+    rc, scans, err = _decode(path)
+    first = err.splitlines()[0]
+    assert rc == 0 and scans == []
+    assert "rejected: none" not in first and "5120 byte(s) that are no Lakibeam payload" in first
+    # in a capture: datagrams of another length are counted by the assembler and named
+    cap = tmp_path / "other.pcap"
+    w = PcapWriter(cap)
+    for i in range(5):
+        w.write_udp(1.0 + i, "192.168.198.2", 2368, "192.168.198.1", 2368, b"\x01" * 100)
+    w.close()
+    rc, scans, err = _decode(cap)
+    assert rc == 0 and scans == [] and "bad_length=5" in err.splitlines()[0]
+
+
+def test_decode_pcap_keeps_the_configured_sensor_and_counts_other_senders(tmp_path: Path) -> None:
+    """issue 14: two senders on the same port were merged into the same scans."""
+    pk = _offline_packets(60)
+    other = _offline_packets(60, res=0.25)
+    path = tmp_path / "two.pcap"
+    w = PcapWriter(path)
+    t = 10.0
+    for a, b in zip(pk, other):
+        t += 192 / (25 * 1440)
+        w.write_udp(t, "192.168.198.2", 2368, "192.168.198.1", 2368, a)
+        w.write_udp(t, "192.168.198.7", 2368, "192.168.198.1", 2368, b)
+    w.close()
+    rc, scans, err = _decode(path, "--no-arrays")
+    summary = json.loads(err.strip().splitlines()[-1])
+    assert rc == 0 and len(scans) == 60 * 192 // 1440  # one sensor's scans, not a mix of both
+    assert summary["device_ip"] == "192.168.198.2"
+    assert summary["other_senders"] == {"192.168.198.7": 60}
+    assert summary["packets"] == 60 and summary["rejected"] == {}
+    first = err.splitlines()[0]
+    assert "60 datagram(s) from other senders (192.168.198.7)" in first and "--device-ip" in first
+    rc, scans7, err = _decode(path, "--no-arrays", "--device-ip", "192.168.198.7")
+    assert rc == 0 and len(scans7) == 60 * 192 // 1440
+    assert json.loads(err.strip().splitlines()[-1])["other_senders"] == {"192.168.198.2": 60}

@@ -568,3 +568,25 @@ def test_scout_run_with_the_example_config(run_dir):
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out.decode(errors="replace")[-2000:]
     assert b"sensor set to standby" in out
+
+
+def test_decode_frames_are_assembled_per_sender(tmp_path, capsys):
+    """issue 14: with two Mid-360s in one capture, --frames builds each sender's frames apart."""
+    pts, imu = capture_packets()
+    path = tmp_path / "two.pcap"
+    from runtime.pcap import PcapWriter
+
+    other = "192.168.1.77"
+    with PcapWriter(str(path)) as w:
+        for i, p in enumerate(pts):
+            w.write_udp(3000.0 + i * 0.00048, *SENSOR, *HOST, p)
+            w.write_udp(3000.0 + i * 0.00048, other, 56300, *HOST, p)
+    lines, summary = decode_cli(capsys, str(path), "--frames", "--no-points")
+    by_src: Dict[str, int] = {}
+    for o in lines:
+        assert o["type"] == "frame"
+        ip = o["source"].rsplit(":", 1)[0]
+        by_src[ip] = by_src.get(ip, 0) + o["points"]
+    total = sum(wire.decode_packet(p).xyz.shape[0] for p in pts)
+    assert by_src == {SENSOR[0]: total, other: total}
+    assert summary["streams"][SENSOR[0]]["point_packets"] == summary["streams"][other]["point_packets"] == len(pts)

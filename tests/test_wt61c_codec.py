@@ -109,7 +109,7 @@ def test_zero_filler_and_junk_are_counted() -> None:
     samples, d = decode_all(data)
     assert len(samples) == 2
     cnt = d.counters()
-    assert cnt["junk_bytes"] == 30 and cnt["zero_bytes"] == 27
+    assert cnt["junk_bytes"] == 3 and cnt["zero_filler_bytes"] == 27
     assert cnt["frames_ok"] == 6 and cnt["checksum_failures"] == 0
 
 
@@ -215,8 +215,8 @@ def test_real_jy61_capture(shared_data: Path) -> None:
     assert len(samples) == 3324
     assert cnt["checksum_failures"] == 0
     assert cnt["bad_type"] == 0
-    assert cnt["frames_ok"] * 11 + cnt["junk_bytes"] + d.parser.pending == len(data)
-    assert cnt["junk_bytes"] == cnt["zero_bytes"]  # only the demo's 0x00 filler between frames
+    assert cnt["frames_ok"] * 11 + cnt["junk_bytes"] + cnt["zero_filler_bytes"] + d.parser.pending == len(data)
+    assert cnt["junk_bytes"] == 0 and cnt["zero_filler_bytes"] > 0  # only the demo's 0x00 filler between frames
     # Physical plausibility of every sample (no false frame slipped through).
     norms = [math.sqrt(sum(a * a for a in s.accel)) for s in samples]
     assert 1.0 < sum(norms) / len(norms) / G < 1.1  # README: mean |a| ≈ 1.05 g

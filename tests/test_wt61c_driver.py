@@ -226,7 +226,7 @@ def test_corrupted_stream_is_counted_and_resyncs(run_dir: Path) -> None:
         got = sub.drain()
         c = imu.counters()
         assert c["checksum_failures"] > 0
-        assert c["junk_bytes"] >= 3 * 3 * 100  # the filler alone
+        assert c["zero_filler_bytes"] >= 3 * 3 * 100  # the filler alone
         assert c["incomplete_triples"] > 0
         assert len(got) >= 0.7 * emu.counters["readings"]
         # An 8-bit sum can pass a damaged frame now and then; it must stay rare.
@@ -375,7 +375,7 @@ def test_scout_decode_real_capture(shared_data: Path) -> None:
     assert set(first) >= {"stamp", "recv", "device", "frame_id", "accel", "gyro", "device_rpy", "temperature"}
     summary = json.loads(r.stderr.strip().splitlines()[-1])
     assert summary["samples"] == 3324 and summary["checksum_failures"] == 0
-    assert summary["junk_bytes"] == summary["zero_filler_bytes"]
+    assert summary["junk_bytes"] == 0 and summary["zero_filler_bytes"] == 8037
     r2 = subprocess.run(SCOUT + ["decode", "wt61c", str(path) + ".missing"], cwd=REPO, capture_output=True, text=True)
     assert r2.returncode == 1 and "cannot read" in r2.stderr
 
@@ -441,3 +441,24 @@ def test_emulator_device_scripted_unplug_cycles(run_dir: Path) -> None:
 async def _wait_health(app: App) -> Any:
     assert await until(lambda: "imu" in app.devices)
     return app.devices["imu"].health
+
+
+def test_decode_names_zero_filler_apart_from_junk(tmp_path: Path) -> None:
+    """issue 14: the 0x00 filler between frames (WitMotion's demo buffer) was reported as junk bytes."""
+    from drivers import wt61c as codec
+
+    t = codec.encode_triple((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 37.0)
+    data = (t + bytes(5)) * 10 + b"\x01\x02\x03"
+    path = tmp_path / "filler.bin"
+    path.write_bytes(data)
+    r = subprocess.run(SCOUT + ["decode", "wt61c", str(path), "--summary-only"], cwd=REPO, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    line, js = r.stderr.strip().splitlines()[-2:]
+    summary = json.loads(js)
+    assert summary["junk_bytes"] == 3 and summary["zero_filler_bytes"] == 50
+    assert "3 junk bytes" in line and "50 zero-filler bytes" in line
+    dec = codec.Wt61cDecoder()
+    dec.feed(data, 1.0)
+    c = dec.counters()  # what the device's status shows
+    assert c["junk_bytes"] == 3 and c["zero_filler_bytes"] == 50 and "zero_bytes" not in c

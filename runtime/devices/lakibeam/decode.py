@@ -11,6 +11,7 @@ import sys
 import time
 from typing import Any, Dict, Optional
 
+import msgspec
 import numpy as np
 
 from drivers import lakibeam as lk
@@ -20,14 +21,24 @@ from runtime.emulators.lakibeam import LakibeamEmulator, StaticPose
 from runtime.messages import LaserScan
 from runtime.sim.world import World
 
+from .config import LakibeamConfig
+
 
 # -- decode -------------------------------------------------------------------------------------------
+
+#: The sender a capture is decoded for by default: the configured default, as the service filters.
+DEFAULT_DEVICE_IP: str = next(f.default for f in msgspec.structs.fields(LakibeamConfig) if f.name == "device_ip")
 
 
 def add_decode_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", default="auto", help="0.25, 0.1 or auto (from the first valid packet)")
     p.add_argument("--frequency", type=int, default=25, help="nominal scan frequency (a starting guess; it is measured)")
-    p.add_argument("--device-ip", default=None, help="pcap: keep only datagrams from this address")
+    p.add_argument(
+        "--device-ip",
+        default=DEFAULT_DEVICE_IP,
+        help=f"pcap: decode the datagrams of this sender (default {DEFAULT_DEVICE_IP}, the configured default, as "
+        "the service does); 'any' merges every sender",
+    )
     p.add_argument("--port", type=int, default=None, help="pcap: keep only datagrams to this UDP port")
     p.add_argument("--max-missing-packets", type=float, default=2.0)
     p.add_argument("--yaw", type=float, default=0.0, help="mounting yaw (rad)")
@@ -63,15 +74,22 @@ def _payloads(path: str, args: argparse.Namespace, summary: Dict[str, Any]) -> A
     packets' own µs timestamps, unwrapped: raw files have no receive times)."""
     if pcap.is_capture(path):
         st = pcap.PcapStats()
-        want_ip = normalize_ip(args.device_ip) if args.device_ip else None
+        want_ip = None if args.device_ip in ("any", "", None) else normalize_ip(args.device_ip)
         skipped = 0
+        others: Dict[str, int] = {}
         for d in pcap.read_udp(path, st):
-            if (want_ip and d.src_ip != want_ip) or (args.port and d.dst_port != args.port):
+            if args.port and d.dst_port != args.port:
                 skipped += 1
+                continue
+            if want_ip and d.src_ip != want_ip:
+                # another sender on the port (a second sensor): never merged into this one's scans
+                others[d.src_ip] = others.get(d.src_ip, 0) + 1
                 continue
             yield d.payload, d.ts
         summary["pcap"] = st.as_dict()
-        summary["pcap"]["filtered_out"] = skipped
+        summary["pcap"]["filtered_out"] = skipped + sum(others.values())
+        summary["device_ip"] = want_ip or "any"
+        summary["other_senders"] = dict(sorted(others.items()))
         return
     sp = lk.PayloadSplitter()
     t = 0.0
@@ -153,9 +171,26 @@ def decode(args: argparse.Namespace) -> int:
             "rejected": {k: v for k, v in st.items() if v and k not in ("packets", "accepted", "scans")},
         }
     )
-    print(f"lakibeam: {n} scan(s) from {st['packets']} packet(s); rejected: {lk.describe_rejections(st)}", file=sys.stderr)
+    print(f"lakibeam: {n} scan(s) from {st['packets']} packet(s); {_not_decoded(st, summary)}", file=sys.stderr)
     print(json.dumps(summary), file=sys.stderr)
     return 0
+
+
+def _not_decoded(st: Dict[str, int], summary: Dict[str, Any]) -> str:
+    """The summary line's account of every input that made no scan: rejected packets, bytes of a raw
+    file that are no payload, datagrams of other senders (and how to decode those instead)."""
+    parts = [lk.describe_rejections(st)] if lk.describe_rejections(st) != "none" else []
+    raw_bad = summary.get("raw", {}).get("rejected_bytes", 0)
+    if raw_bad:
+        parts.append(f"{raw_bad} byte(s) that are no Lakibeam payload")
+    text = "rejected: " + (", ".join(parts) if parts else "none")
+    others = summary.get("other_senders") or {}
+    if others:
+        text += (
+            f"; {sum(others.values())} datagram(s) from other senders ({', '.join(others)}) not decoded: "
+            f"only {summary['device_ip']}'s are; pick another with --device-ip IP, or merge all with --device-ip any"
+        )
+    return text
 
 
 # -- benchmark -------------------------------------------------------------------------------------

@@ -65,7 +65,7 @@ def decode(args: argparse.Namespace) -> int:
         "frames_ok": c["frames_ok"],
         "checksum_failures": c["checksum_failures"],
         "junk_bytes": c["junk_bytes"],
-        "zero_filler_bytes": c["zero_bytes"],
+        "zero_filler_bytes": c["zero_filler_bytes"],
         "bad_type": c["bad_type"],
         "incomplete_triples": c["incomplete_triples"],
         "other_frames": c["other_frames"],
@@ -73,7 +73,7 @@ def decode(args: argparse.Namespace) -> int:
     }
     print(
         "wt61c: {samples} samples from {frames_ok} frames ok; {checksum_failures} checksum failures; "
-        "{junk_bytes} junk bytes ({zero_filler_bytes} zero filler); {incomplete_triples} incomplete triples; "
+        "{junk_bytes} junk bytes; {zero_filler_bytes} zero-filler bytes; {incomplete_triples} incomplete triples; "
         "{other_frames} other frames; {trailing_partial_bytes} trailing partial bytes".format(**summary),
         file=sys.stderr,
     )
