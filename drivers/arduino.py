@@ -21,7 +21,7 @@ Three parts, all pure:
   (:meth:`ReplyParser.events`). Line-buffered with a line-length cap, linear in the input in the worst
   case: each byte is looked at a bounded number of times and an overlong line is dropped, not kept.
 * :class:`LinkPolicy` — *what* to write *when*, from connection events, replies, the wanted command,
-  a liveness verdict and the time. The transport (``runtime/devices/arduino.py``) only moves bytes and
+  a liveness verdict and the time. The transport (``runtime/devices/arduino/link.py``) only moves bytes and
   calls it. Keeping the policy sans-IO lets tests drive every failsafe rule with a fake clock.
 """
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import time
 from pathlib import Path
 from typing import Any, Callable, Dict
 
@@ -22,6 +21,7 @@ from runtime.devices.button.twin import twin_for
 from runtime.devices.contract import DeviceType, validate
 from runtime.settings.base import DeviceConfig
 from tests.conftest import run_async
+from tests.test_imu_i2c import until
 
 TYPES = registry.device_types()
 TWINS = [t for t in TYPES if registry.device(t).twin_of is not None]
@@ -114,15 +114,6 @@ def _twin_table(name: str, tmp: Path) -> Dict[str, Any]:
     if name in ("wt61c-emulator", "wit-i2c-emulator"):
         return {"motion": "scripted"}
     return {}
-
-
-async def until(cond: Callable[[], bool], timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        await asyncio.sleep(0.02)
-    return cond()
 
 
 @pytest.mark.parametrize("name", TWINS)

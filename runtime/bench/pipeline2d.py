@@ -10,7 +10,7 @@ host time it would be received. Generating them is not timed.
 
 Timed, in receive order, exactly the code the service runs per message:
 
-* ``decode``: the Lakibeam device's feeder (``runtime.devices.lakibeam.feeder``: codec, scan assembly,
+* ``decode``: the Lakibeam device's feeder (``runtime.devices.lakibeam.device.feeder``: codec, scan assembly,
   clock mapping, publish on the bus) and the WT61C codec (``drivers.wt61c.Wt61cDecoder``, as the
   ``wt61c`` device feeds it) publishing on the bus;
 * ``imu``: the imu task's per-device estimator (:class:`runtime.tasks.imu.ImuState`: mounting, bias,

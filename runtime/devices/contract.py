@@ -17,8 +17,9 @@ A device type provides:
   (None for devices that take no bytes in replay).
 * ``twin`` — the name of the emulator device type that exercises this one over real wire bytes
   (on the real type), and ``twin_of`` — the real type's name (on the emulator type).
-* ``decode_help`` + ``add_decode_args(parser)`` + ``decode(args)`` — ``scout decode <name>``
-  (declared by ``decode_help`` being non-empty).
+* ``decode_help`` + ``decoder`` — ``scout decode <name>``: ``decoder`` is the device's decode
+  module (a :class:`DecodeCommand`: ``add_decode_args(parser)``, ``decode(args)``,
+  ``bench_decode()``); the methods of the same names delegate to it. Declared by ``decode_help``.
 * ``bench_decode()`` — optional codec throughput figures for ``scout bench decode``.
 * ``order`` — the shutdown group (:mod:`runtime.supervisor` ``ORDER_*``); ``chain`` — a failure
   stops the rover.
@@ -28,7 +29,7 @@ from __future__ import annotations
 
 import argparse
 from abc import ABC, abstractmethod
-from typing import Any, Callable, ClassVar, Dict, List, Optional, Type
+from typing import Any, Callable, ClassVar, Dict, List, Optional, Protocol, Type
 
 from runtime.devices.base import DeviceContext
 from runtime.settings.base import DeviceConfig
@@ -36,6 +37,19 @@ from runtime.supervisor import ORDER_DEVICE
 
 #: What ``feeder(ctx)`` returns: called with each serial chunk / UDP datagram, receive time, source.
 Feed = Callable[[bytes, float, str], None]
+
+
+class DecodeCommand(Protocol):
+    """What a device's decode module provides (``runtime/devices/<device>/decode.py``)."""
+
+    def add_decode_args(self, parser: argparse.ArgumentParser) -> None:
+        """Arguments of ``scout decode <name>`` beyond INPUT."""
+
+    def decode(self, args: argparse.Namespace) -> int:
+        """JSON lines on stdout, a summary on stderr; the exit code."""
+
+    def bench_decode(self) -> Dict[str, Any]:
+        """The codec's throughput (messages/s on one core, multiple of the line rate)."""
 
 
 class DeviceType(ABC):
@@ -48,6 +62,7 @@ class DeviceType(ABC):
     twin: ClassVar[Optional[str]] = None
     twin_of: ClassVar[Optional[str]] = None
     decode_help: ClassVar[str] = ""
+    decoder: ClassVar[Optional[DecodeCommand]] = None
 
     @abstractmethod
     async def run(self, ctx: DeviceContext) -> None:
@@ -71,14 +86,18 @@ class DeviceType(ABC):
 
     def add_decode_args(self, parser: argparse.ArgumentParser) -> None:
         """Arguments of ``scout decode <name>`` beyond INPUT."""
+        if self.decoder is not None:
+            self.decoder.add_decode_args(parser)
 
     def decode(self, args: argparse.Namespace) -> int:
         """``scout decode <name>``: JSON lines on stdout, a summary on stderr; the exit code."""
-        raise NotImplementedError(f"{self.name}: no decode command")
+        if self.decoder is None:
+            raise NotImplementedError(f"{self.name}: no decode command")
+        return self.decoder.decode(args)
 
     def bench_decode(self) -> Optional[Dict[str, Any]]:
         """Codec throughput for ``scout bench decode`` (None: this type has no codec of its own)."""
-        return None
+        return self.decoder.bench_decode() if self.decoder is not None else None
 
     def __repr__(self) -> str:
         return f"<device type {self.name}>"
@@ -103,10 +122,11 @@ def validate(dt: DeviceType) -> List[str]:
         v = getattr(dt, key)
         if v is not None and (not isinstance(v, str) or not v):
             out.append(f"{where}: {key} must be a type name or None")
-    if dt.decodes and cls.decode is DeviceType.decode:
-        out.append(f"{where}: decode_help is set but decode() is not implemented")
-    if not dt.decodes and cls.decode is not DeviceType.decode:
-        out.append(f"{where}: decode() is implemented but decode_help is empty")
+    has_decode = dt.decoder is not None or cls.decode is not DeviceType.decode
+    if dt.decodes and not has_decode:
+        out.append(f"{where}: decode_help is set but there is no decoder (nor a decode() override)")
+    if not dt.decodes and has_decode:
+        out.append(f"{where}: a decoder is set but decode_help is empty")
     return out
 
 

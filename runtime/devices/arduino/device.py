@@ -3,8 +3,7 @@
 
 from __future__ import annotations
 
-import argparse
-from typing import Any, Dict, Optional
+from typing import Optional
 
 from runtime.devices.base import DeviceContext
 from runtime.devices.contract import DeviceType, Feed
@@ -35,6 +34,7 @@ class Arduino(DeviceType):
     chain = True
     twin = "arduino-emulator"
     decode_help = "decode Arduino motor-controller replies (or, with --direction host, commands)"
+    decoder = decode_cmd
 
     async def run(self, ctx: DeviceContext) -> None:
         await _run_arduino(ctx)
@@ -44,12 +44,3 @@ class Arduino(DeviceType):
 
     def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
         return feeder(ctx)
-
-    def add_decode_args(self, parser: argparse.ArgumentParser) -> None:
-        decode_cmd.add_decode_args(parser)
-
-    def decode(self, args: argparse.Namespace) -> int:
-        return decode_cmd.decode(args)
-
-    def bench_decode(self) -> Optional[Dict[str, Any]]:
-        return decode_cmd.bench_decode()

@@ -6,16 +6,14 @@ from __future__ import annotations
 import os
 import tempfile
 import weakref
-from typing import Any, Optional
+from typing import Any
 
 from runtime.devices.base import DeviceContext
-from runtime.devices.contract import DeviceType, Feed
 from runtime.emulators.arduino import ArduinoEmulator, Firmware
-from runtime.supervisor import ORDER_MOTOR
 
 from .config import ArduinoEmulatorConfig
-from .device import _shutdown
-from .link import MotorLink, _LINKS, feeder
+from .device import Arduino
+from .link import MotorLink, _LINKS
 
 async def _run_emulator(ctx: DeviceContext) -> None:
     """Start the firmware twin on a pty, then the real link on the pty's path."""
@@ -58,20 +56,15 @@ def emulator_for(ctx: DeviceContext) -> Any:
     return _EMULATORS.get(ctx)
 
 
-class ArduinoTwin(DeviceType):
-    """``type = "arduino-emulator"``."""
+class ArduinoTwin(Arduino):
+    """``type = "arduino-emulator"``: the ``arduino`` type (order, shutdown, feeder) on the firmware twin."""
 
     name = "arduino-emulator"
     config = ArduinoEmulatorConfig
-    order = ORDER_MOTOR
-    chain = True
     twin_of = "arduino"
+    twin = None
+    decode_help = ""
+    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await _run_emulator(ctx)
-
-    async def shutdown(self, ctx: DeviceContext) -> None:
-        await _shutdown(ctx)
-
-    def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
-        return feeder(ctx)

@@ -1,7 +1,7 @@
 """Button twins as device types: the real runners against :mod:`runtime.emulators.button`.
 
 ``button-evdev-emulator`` (input_event records through a FIFO), ``button-sysfs-emulator`` (a value
-file) and ``button-pcf8574-emulator`` (a fake smbus2 expander). The twin is reachable for tests and
+file) and ``button-pcf8574-emulator`` (a fake smbus2 expander). Each subclasses its real type (shutdown, feeder). The twin is reachable for tests and
 diagnostics through :func:`twin_for`, and its state shows in status as ``emulator.<name>``.
 """
 
@@ -12,12 +12,10 @@ import weakref
 from typing import Any, Awaitable, Optional
 
 from runtime.devices.base import DeviceContext
-from runtime.devices.contract import DeviceType, Feed
 from runtime.emulators.button import ButtonTwin, EvdevTwin, Pcf8574Twin, SysfsTwin
 
-from .button import feeder
 from .config import EvdevButtonEmulatorConfig, Pcf8574ButtonEmulatorConfig, SysfsButtonEmulatorConfig
-from .device import _run_evdev, _run_pcf8574, _run_sysfs, _shutdown
+from .device import EvdevButton, Pcf8574Button, SysfsButton, _run_evdev, _run_pcf8574, _run_sysfs
 
 _TWINS: "weakref.WeakKeyDictionary[Any, ButtonTwin]" = weakref.WeakKeyDictionary()
 
@@ -44,20 +42,13 @@ async def _run_twin(ctx: DeviceContext, twin: ButtonTwin, runner: Awaitable[None
         twin.close()
 
 
-class _ButtonTwinType(DeviceType):
-    async def shutdown(self, ctx: DeviceContext) -> None:
-        await _shutdown(ctx)
-
-    def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
-        return feeder(ctx)
-
-
-class EvdevButtonTwin(_ButtonTwinType):
+class EvdevButtonTwin(EvdevButton):
     """``type = "button-evdev-emulator"``."""
 
     name = "button-evdev-emulator"
     config = EvdevButtonEmulatorConfig
     twin_of = "button-evdev"
+    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         cfg: EvdevButtonEmulatorConfig = ctx.config  # type: ignore[assignment]
@@ -65,24 +56,26 @@ class EvdevButtonTwin(_ButtonTwinType):
         await _run_twin(ctx, twin, _run_evdev(ctx, path=twin.path))
 
 
-class SysfsButtonTwin(_ButtonTwinType):
+class SysfsButtonTwin(SysfsButton):
     """``type = "button-sysfs-emulator"``."""
 
     name = "button-sysfs-emulator"
     config = SysfsButtonEmulatorConfig
     twin_of = "button-sysfs"
+    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         twin = SysfsTwin(ctx.config.active_low)
         await _run_twin(ctx, twin, _run_sysfs(ctx, value_path=twin.path))
 
 
-class Pcf8574ButtonTwin(_ButtonTwinType):
+class Pcf8574ButtonTwin(Pcf8574Button):
     """``type = "button-pcf8574-emulator"``."""
 
     name = "button-pcf8574-emulator"
     config = Pcf8574ButtonEmulatorConfig
     twin_of = "button-pcf8574"
+    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         cfg: Pcf8574ButtonEmulatorConfig = ctx.config  # type: ignore[assignment]

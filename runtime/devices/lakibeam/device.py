@@ -33,7 +33,6 @@ Example (also in tests/lakibeam_example.toml)::
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import logging
 import math
@@ -291,18 +290,10 @@ class Lakibeam(DeviceType):
     chain = True  # a dead LiDAR must stop the rover
     twin = "lakibeam-emulator"
     decode_help = "Lakibeam1 UDP payloads (pcap/pcapng or raw 1206-byte payloads) -> one JSON scan per line"
+    decoder = decode_cmd
 
     async def run(self, ctx: DeviceContext) -> None:
         await run(ctx)
 
     def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
         return feeder(ctx)
-
-    def add_decode_args(self, parser: argparse.ArgumentParser) -> None:
-        decode_cmd.add_decode_args(parser)
-
-    def decode(self, args: argparse.Namespace) -> int:
-        return decode_cmd.decode(args)
-
-    def bench_decode(self) -> Optional[Dict[str, Any]]:
-        return decode_cmd.bench_decode()

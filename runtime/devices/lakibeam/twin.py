@@ -9,13 +9,12 @@ from typing import Any, Optional, Tuple
 
 from drivers import lakibeam as lk
 from runtime.devices.base import DeviceContext
-from runtime.devices.contract import DeviceType, Feed
 from runtime.emulators.lakibeam import Faults, LakibeamEmulator, LakibeamHttpFake, StaticPose
 from runtime.sim.scenario import scenario_for
 from runtime.sim.world import World
 
 from .config import LakibeamEmulatorConfig
-from .device import _Driver, feeder
+from .device import Lakibeam, _Driver
 
 # -- the emulator device ---------------------------------------------------------------------------
 
@@ -94,16 +93,15 @@ async def run_emulator(ctx: DeviceContext) -> None:
         ctx.app.status_providers.pop(f"lakibeam-emulator:{ctx.name}", None)
 
 
-class LakibeamTwin(DeviceType):
-    """``type = "lakibeam-emulator"``."""
+class LakibeamTwin(Lakibeam):
+    """``type = "lakibeam-emulator"``: the ``lakibeam`` type (feeder, chain) against the twin."""
 
     name = "lakibeam-emulator"
     config = LakibeamEmulatorConfig
-    chain = True
     twin_of = "lakibeam"
+    twin = None
+    decode_help = ""
+    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await run_emulator(ctx)
-
-    def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
-        return feeder(ctx)

@@ -23,7 +23,6 @@ so ``scout replay`` drives the same codec with the same bytes and receive times.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import logging
 import socket
@@ -358,6 +357,7 @@ class Livox(DeviceType):
     chain = True
     twin = "livox-emulator"
     decode_help = "decode Livox Mid-360 point/IMU packets (pcap, or raw concatenated payloads)"
+    decoder = decode_cmd
 
     async def run(self, ctx: DeviceContext) -> None:
         await _run_driver(ctx)
@@ -367,12 +367,3 @@ class Livox(DeviceType):
 
     def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
         return feeder(ctx)
-
-    def add_decode_args(self, parser: argparse.ArgumentParser) -> None:
-        decode_cmd.add_decode_args(parser)
-
-    def decode(self, args: argparse.Namespace) -> int:
-        return decode_cmd.decode(args)
-
-    def bench_decode(self) -> Optional[Dict[str, Any]]:
-        return decode_cmd.bench_decode()

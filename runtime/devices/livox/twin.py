@@ -4,18 +4,16 @@
 from __future__ import annotations
 
 import weakref
-from typing import Any, Dict, Optional
+from typing import Any, Dict
 
 from drivers import livox_control as lc
 from runtime.devices.base import DeviceContext
-from runtime.devices.contract import DeviceType, Feed
 from runtime.emulators.livox.emulator import LivoxEmulator
 from runtime.emulators.livox.state import EmulatorOptions, Faults
 from runtime.sim.scenario import scenario_for
 
 from .config import LivoxEmulatorConfig
-from .device import _run_driver, _shutdown
-from .pipeline import feeder
+from .device import Livox, _run_driver
 
 # -- the emulator device ------------------------------------------------------------------------------
 
@@ -83,19 +81,15 @@ async def _run_emulator(ctx: DeviceContext) -> None:
 _TWINS: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
 
 
-class LivoxTwin(DeviceType):
-    """``type = "livox-emulator"``."""
+class LivoxTwin(Livox):
+    """``type = "livox-emulator"``: the ``livox`` type (shutdown, feeder) with the twin started first."""
 
     name = "livox-emulator"
     config = LivoxEmulatorConfig
-    chain = True
     twin_of = "livox"
+    twin = None
+    decode_help = ""
+    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await _run_emulator(ctx)
-
-    async def shutdown(self, ctx: DeviceContext) -> None:
-        await _shutdown(ctx)
-
-    def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
-        return feeder(ctx)

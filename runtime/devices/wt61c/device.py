@@ -7,8 +7,7 @@ unless ``frame = "base_link"``, in which case ``mounting_rpy`` is applied here) 
 
 from __future__ import annotations
 
-import argparse
-from typing import Any, Dict, Optional
+from typing import Any, Optional
 
 from drivers import wt61c as codec
 from runtime.devices.base import DeviceContext
@@ -54,21 +53,13 @@ class Wt61c(DeviceType):
     config = Wt61cConfig
     twin = "wt61c-emulator"
     decode_help = "WT61C/JY61 raw serial bytes -> ImuSample JSON lines"
+    decoder = decode_cmd
 
     async def run(self, ctx: DeviceContext) -> None:
         await run_registered(ctx, SerialImu(ctx, ctx.config))
 
     def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
         return feeder(ctx)
-
-    def add_decode_args(self, parser: argparse.ArgumentParser) -> None:
-        decode_cmd.add_decode_args(parser)
-
-    def decode(self, args: argparse.Namespace) -> int:
-        return decode_cmd.decode(args)
-
-    def bench_decode(self) -> Optional[Dict[str, Any]]:
-        return decode_cmd.bench_decode()
 
 
 class WitI2c(DeviceType):

@@ -8,10 +8,9 @@ import asyncio
 import os
 import shutil
 import tempfile
-from typing import Any, Optional
+from typing import Any
 
 from runtime.devices.base import DeviceContext
-from runtime.devices.contract import DeviceType, Feed
 from runtime.emulators.pty import PtyPort
 from runtime.emulators.wit_i2c import WitI2cBusEmulator, scripted_motion
 from runtime.emulators.wt61c import Corruption, ScriptedMotion, SensorModel, Wt61cEmulator
@@ -20,7 +19,7 @@ from runtime.sim.scenario import scenario_for
 
 from .commands import register, unregister
 from .config import WitI2cEmulatorConfig, Wt61cEmulatorConfig
-from .device import feeder, run_registered
+from .device import WitI2c, Wt61c, run_registered
 from .i2c import I2cImu
 from .publisher import _mount_matrix
 from .serial import SerialImu
@@ -99,18 +98,18 @@ async def run_emulator(ctx: DeviceContext) -> None:
             shutil.rmtree(tmpdir, ignore_errors=True)
 
 
-class Wt61cTwin(DeviceType):
-    """``type = "wt61c-emulator"``."""
+class Wt61cTwin(Wt61c):
+    """``type = "wt61c-emulator"``: the ``wt61c`` type (feeder) on the pty twin."""
 
     name = "wt61c-emulator"
     config = Wt61cEmulatorConfig
     twin_of = "wt61c"
+    twin = None
+    decode_help = ""
+    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await run_emulator(ctx)
-
-    def feeder(self, ctx: DeviceContext) -> Optional[Feed]:
-        return feeder(ctx)
 
 
 def make_i2c_emulator(ctx: DeviceContext, cfg: WitI2cEmulatorConfig) -> WitI2cBusEmulator:
@@ -129,12 +128,13 @@ def make_i2c_emulator(ctx: DeviceContext, cfg: WitI2cEmulatorConfig) -> WitI2cBu
     return WitI2cBusEmulator(motion, cfg.address, cfg.update_rate, noise=cfg.noise, seed=cfg.seed)
 
 
-class WitI2cTwin(DeviceType):
+class WitI2cTwin(WitI2c):
     """``type = "wit-i2c-emulator"``: the real I²C driver (thread, stamping, commands) on a fake bus."""
 
     name = "wit-i2c-emulator"
     config = WitI2cEmulatorConfig
     twin_of = "wit-i2c"
+    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         emu = make_i2c_emulator(ctx, ctx.config)
