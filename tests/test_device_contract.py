@@ -163,6 +163,8 @@ def test_button_twins_are_pressed_through_the_real_runner(name: str, run_dir: Pa
             assert await until(lambda: h.counters.get("presses", 0) == 1, 5.0), h.counters
             twin.release()
             assert await until(lambda: h.counters.get("short_presses", 0) == 1, 5.0), h.counters
+            # the short press called map.toggle in-process; let it finish before the App stops
+            assert await until(lambda: h.counters.get("actions_ok", 0) + h.counters.get("actions_failed", 0) == 1, 10.0)
         finally:
             app.request_stop("test")
             await asyncio.wait_for(task, 30.0)
