@@ -1,7 +1,7 @@
 """What a device's runtime wiring gets: :class:`DeviceContext` (bus, health, control hooks, raw tap).
 
-A device module in :mod:`runtime.devices` is the glue between a driver (codec + transport in
-``drivers/``) and the rest of Scout. Its ``run(ctx)`` coroutine is supervised like any task: if it
+A device type (:class:`runtime.devices.contract.DeviceType`) is the glue between a driver (codec +
+transport in ``drivers/``) and the rest of Scout. Its ``run(ctx)`` coroutine is supervised like any task: if it
 raises it is restarted with backoff. Inside, it should handle the expected failures itself (port
 missing, device unplugged) by reporting them through ``ctx.health`` and retrying, so that a restart
 by the supervisor means a bug, not a cable.
