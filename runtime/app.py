@@ -25,12 +25,13 @@ from runtime import registry
 from runtime.bus import Bus
 from runtime.control import ControlServer
 from runtime.devices.base import DeviceContext
+from runtime.devices.contract import DeviceType
 from runtime.health import health_loop, snapshot, summary_line
 from runtime.loop import StallProbe, loop_name
 from runtime.sdnotify import Notifier, watchdog_interval
-from runtime.services import ImuRelay, MappingService
+from runtime.services import ImuEstimate, ImuRelay, MappingService
 from runtime.settings.sections import ScoutConfig
-from runtime.supervisor import ORDER_DEVICE, ORDER_SERVICE, Supervisor, TaskSpec, TaskState
+from runtime.supervisor import ORDER_SERVICE, Supervisor, TaskSpec, TaskState
 
 if TYPE_CHECKING:  # pragma: no cover - annotation only: the simulator is not needed to run a robot
     from runtime.sim.scenario import Scenario
@@ -78,6 +79,8 @@ class App:
         self.mapping: Optional[MappingService] = None
         #: The imu task's republishing state, for the odometry task's deterministic IMU wait.
         self.imu_relay: Optional[ImuRelay] = None
+        #: The imu task's estimators, for the IMU devices' calibration commands (stillness, bias, yaw).
+        self.imu_estimate: Optional[ImuEstimate] = None
         self._built = False
         # Import every task module and this config's device modules now, before the loop's clock (the
         # stall probe) starts: the first import of scipy & co. takes about a second and used to run
@@ -162,12 +165,11 @@ class App:
         return "stopping"
 
 
-def _device_spec(mod: Any, ctx: DeviceContext) -> TaskSpec:
-    shutdown = getattr(mod, "shutdown", None)
+def _device_spec(dt: DeviceType, ctx: DeviceContext) -> TaskSpec:
     return TaskSpec(
         name=f"device:{ctx.name}",
-        run=lambda st: mod.run(ctx),
-        order=getattr(mod, "ORDER", ORDER_DEVICE),
-        on_shutdown=(lambda: shutdown(ctx)) if shutdown is not None else None,
-        chain=bool(getattr(mod, "CHAIN", False)),
+        run=lambda st: dt.run(ctx),
+        order=dt.order,
+        on_shutdown=(lambda: dt.shutdown(ctx)) if dt.has_shutdown else None,
+        chain=dt.chain,
     )

@@ -1,14 +1,16 @@
-"""The typed services tasks offer each other through :class:`runtime.app.App`.
+"""The typed services tasks offer each other, and devices, through :class:`runtime.app.App`.
 
 Why Protocols here rather than the classes: ``App`` declares what it offers (``app.mapping``,
-``app.imu_relay``) without importing the task modules that implement them, and a task depends only on
-the few calls it uses of another task. Each service is ``None`` on an App whose config does not build
-the task that provides it; a task sets its field in its ``build(app)``.
+``app.imu_relay``, ``app.imu_estimate``) without importing the task modules that implement them, and a
+user depends only on the few calls it uses. A device that needs a task's state (the WT61C calibration
+commands ask the imu task whether the device is still, and reset its bias and yaw afterwards) reads
+the service instead of importing the task. Each service is ``None`` on an App whose config does not
+build the task that provides it; a task sets its field in its ``build(app)``.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, Protocol
+from typing import Any, Dict, Optional, Protocol
 
 
 class ImuRelay(Protocol):
@@ -38,4 +40,25 @@ class MappingService(Protocol):
 
     def idle(self) -> bool:
         """True when no registered scan waits for the map worker and the worker has nothing queued."""
+        ...
+
+
+class ImuEstimate(Protocol):
+    """What the imu task offers about its per-device estimators (``runtime.tasks.imu.ImuState``)."""
+
+    @property
+    def primary(self) -> str:
+        """The device whose estimate the rest of Scout uses by default."""
+        ...
+
+    def still(self, device: str = "") -> Optional[bool]:
+        """True at rest, False moving, None when nothing recent is known."""
+        ...
+
+    def reset_bias(self, device: str = "") -> None:
+        """Learn the gyro bias again (the device's own offsets changed)."""
+        ...
+
+    def zero_yaw(self, device: str = "") -> None:
+        """The device's yaw was zeroed: zero the estimator's yaw too."""
         ...

@@ -21,8 +21,14 @@ from drivers import livox as wire
 from drivers import livox_control as lc
 from runtime import config
 from runtime.app import App
-from runtime.devices import livox as dev
-from runtime.emulators import livox as emu
+from runtime.devices.livox import decode as dev_decode
+from runtime.devices.livox import device as dev
+from runtime.devices.livox import ports as dev_ports
+from runtime.devices.livox import twin as dev_twin
+from runtime.emulators.livox.emulator import LivoxEmulator
+from runtime.emulators.livox.geometry import PACKET_PERIOD_NS
+from runtime.emulators.livox.packets import PacketSource
+from runtime.emulators.livox.state import EmulatorOptions
 from runtime.messages import ImuSample, PointCloud
 from tests.conftest import REPO, run_async
 
@@ -41,7 +47,7 @@ def make_cfg(run_dir: Path, devices: Dict[str, Dict[str, Any]]) -> Any:
 
 
 #: Point packets in one 0.1 s frame (96 points every 480 µs: ~2083 packets/s, 200 000 points/s).
-PER_FRAME = 0.1 / (emu.PACKET_PERIOD_NS * 1e-9)
+PER_FRAME = 0.1 / (PACKET_PERIOD_NS * 1e-9)
 
 
 class StopAndDrain:
@@ -102,8 +108,8 @@ async def run_app(
             got[t] += s.drain()
         for name in app.devices:
             ctx = app.devices[name]
-            if ctx in dev._TWINS:
-                seen.setdefault("twins", {})[name] = dev._TWINS[ctx]
+            if ctx in dev_twin._TWINS:
+                seen.setdefault("twins", {})[name] = dev_twin._TWINS[ctx]
         if during is not None:
             await during(app, seen)
         if until is not None:
@@ -306,10 +312,10 @@ def test_a_twin_streams_only_while_its_route_on_the_shared_ports_exists(run_dir,
     seen: List[Tuple[str, str, bool]] = []
 
     def routed(ip: str) -> bool:
-        muxes = [m for m in dev._MUXES.values() if m.key[1] in (ports["port"], ports["imu_port"])]
+        muxes = [m for m in dev_ports._MUXES.values() if m.key[1] in (ports["port"], ports["imu_port"])]
         return len(muxes) == 2 and all(ip in m.routes for m in muxes)
 
-    start, stop = emu.LivoxEmulator.start, emu.LivoxEmulator.stop
+    start, stop = LivoxEmulator.start, LivoxEmulator.stop
 
     async def checked_start(self: Any) -> None:
         seen.append(("start", self.opt.device_ip, routed(self.opt.device_ip)))
@@ -320,8 +326,8 @@ def test_a_twin_streams_only_while_its_route_on_the_shared_ports_exists(run_dir,
             seen.append(("stop", self.opt.device_ip, routed(self.opt.device_ip)))
         await stop(self)
 
-    monkeypatch.setattr(emu.LivoxEmulator, "start", checked_start)
-    monkeypatch.setattr(emu.LivoxEmulator, "stop", checked_stop)
+    monkeypatch.setattr(LivoxEmulator, "start", checked_start)
+    monkeypatch.setattr(LivoxEmulator, "stop", checked_stop)
     cfg = make_cfg(
         run_dir,
         {
@@ -441,7 +447,7 @@ def capture_packets() -> Tuple[List[bytes], List[bytes]]:
         def pose_at(self, t):
             return (8.25, 9.3, 0.3)
 
-    src = emu.PacketSource(emu.EmulatorOptions(range_noise=0.0), World.default(), Still())
+    src = PacketSource(EmulatorOptions(range_noise=0.0), World.default(), Still())
     pts = src.point_packets(0.0, 250, 1, 0)
     imu = [src.imu_packet(k * 0.005) for k in range(25)]
     return pts, imu
@@ -525,7 +531,7 @@ def test_decode_missing_file_is_a_clean_error(tmp_path, capsys):
 
 
 def test_bench_decode_reports_line_rate_multiple():
-    r = dev.bench_decode()
+    r = dev_decode.bench_decode()
     assert set(r) >= {"type1", "type2", "type3", "line_rate_multiple"}
     assert r["type1"]["points_per_s"] == pytest.approx(r["type1"]["packets_per_s"] * 96, rel=0.01)
     print(json.dumps(r))
@@ -552,7 +558,7 @@ def test_feeder_is_deterministic_for_replay(run_dir):
         runs.append([codec_wire.encode(m) for s in subs for m in s.drain()])
         assert feed.foreign == 1
     assert runs[0] == runs[1]
-    assert len(runs[0]) == 2 + 25 - feed.decoder.counters["imu_warmup"]
+    assert len(runs[0]) == 2 + 25 - feed.decoder.counters()["imu_warmup"]
 
 
 # -- scout run ------------------------------------------------------------------------------------------
@@ -594,3 +600,25 @@ def test_scout_run_with_the_example_config(run_dir):
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out.decode(errors="replace")[-2000:]
     assert b"sensor set to standby" in out
+
+
+def test_decode_frames_are_assembled_per_sender(tmp_path, capsys):
+    """issue 14: with two Mid-360s in one capture, --frames builds each sender's frames apart."""
+    pts, imu = capture_packets()
+    path = tmp_path / "two.pcap"
+    from runtime.pcap import PcapWriter
+
+    other = "192.168.1.77"
+    with PcapWriter(str(path)) as w:
+        for i, p in enumerate(pts):
+            w.write_udp(3000.0 + i * 0.00048, *SENSOR, *HOST, p)
+            w.write_udp(3000.0 + i * 0.00048, other, 56300, *HOST, p)
+    lines, summary = decode_cli(capsys, str(path), "--frames", "--no-points")
+    by_src: Dict[str, int] = {}
+    for o in lines:
+        assert o["type"] == "frame"
+        ip = o["source"].rsplit(":", 1)[0]
+        by_src[ip] = by_src.get(ip, 0) + o["points"]
+    total = sum(wire.decode_packet(p).xyz.shape[0] for p in pts)
+    assert by_src == {SENSOR[0]: total, other: total}
+    assert summary["streams"][SENSOR[0]]["point_packets"] == summary["streams"][other]["point_packets"] == len(pts)

@@ -10,7 +10,7 @@ host time it would be received. Generating them is not timed.
 
 Timed, in receive order, exactly the code the service runs per message:
 
-* ``decode``: the Lakibeam device's feeder (``runtime.devices.lakibeam.feeder``: codec, scan assembly,
+* ``decode``: the Lakibeam device's feeder (``runtime.devices.lakibeam.device.feeder``: codec, scan assembly,
   clock mapping, publish on the bus) and the WT61C codec (``drivers.wt61c.Wt61cDecoder``, as the
   ``wt61c`` device feeds it) publishing on the bus;
 * ``imu``: the imu task's per-device estimator (:class:`runtime.tasks.imu.ImuState`: mounting, bias,
@@ -152,9 +152,8 @@ class Handheld2D:
         t = self.t
         c0 = time.process_time()
         if kind == "imu":
-            if self.imu_dec.feed(data, recv):
-                for s in self.imu_dec.take():
-                    self.imu_ctx.publish("imu", s)
+            for s in self.imu_dec.feed(data, recv):
+                self.imu_ctx.publish("imu", s)
         else:
             self.lidar_feed(data, recv, "")
         c1 = time.process_time()
@@ -258,7 +257,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             "grid_scans": last.mapper.grid.stats.scans,
             "scans_without_gyro_cover": last.held,
             "obstacle_levels": last.levels,
-            "lakibeam": last.lidar_feed.assembler.stats(),
+            "lakibeam": last.lidar_feed.assembler.counters(),
         },
         "accuracy_vs_walk": _accuracy(last, sc),
         "generate_s (not timed)": round(gen_s, 2),

@@ -1,7 +1,7 @@
 """What a device's runtime wiring gets: :class:`DeviceContext` (bus, health, control hooks, raw tap).
 
-A device module in :mod:`runtime.devices` is the glue between a driver (codec + transport in
-``drivers/``) and the rest of Scout. Its ``run(ctx)`` coroutine is supervised like any task: if it
+A device type (:class:`runtime.devices.contract.DeviceType`) is the glue between a driver (codec +
+transport in ``drivers/``) and the rest of Scout. Its ``run(ctx)`` coroutine is supervised like any task: if it
 raises it is restarted with backoff. Inside, it should handle the expected failures itself (port
 missing, device unplugged) by reporting them through ``ctx.health`` and retrying, so that a restart
 by the supervisor means a bug, not a cable.
@@ -9,16 +9,38 @@ by the supervisor means a bug, not a cable.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
-from typing import TYPE_CHECKING, Any, Awaitable, Callable, Dict, Optional
+from typing import TYPE_CHECKING, Any, Awaitable, Callable, Dict, Optional, Protocol
 
 from runtime.messages import DeviceState, DeviceStatus, RawInput
+from runtime.services import ImuEstimate
 from runtime.stats import RateMeter
 
-if TYPE_CHECKING:  # pragma: no cover
-    from runtime.app import App
+if TYPE_CHECKING:  # pragma: no cover - annotations only; none of these imports runtime.app
+    from runtime.bus import Bus
+    from runtime.control import ControlServer
+    from runtime.loop import StallProbe
     from runtime.settings.base import DeviceConfig
+    from runtime.settings.sections import ScoutConfig
+    from runtime.supervisor import Supervisor
+
+
+class DeviceHost(Protocol):
+    """The part of :class:`runtime.app.App` devices use. A Protocol, so this module (which the App
+    imports) does not import the App back: the App satisfies it structurally."""
+
+    cfg: "ScoutConfig"
+    bus: "Bus"
+    control: "ControlServer"
+    imu_estimate: Optional[ImuEstimate]
+    status_providers: Dict[str, Callable[[], Any]]
+    stall: "StallProbe"
+    supervisor: "Supervisor"
+    stopping: asyncio.Event
+    sim: Any
+    clock: Callable[[], float]
 
 
 class DeviceHealth:
@@ -100,7 +122,7 @@ class DeviceHealth:
 class DeviceContext:
     """Everything a device's ``run(ctx)`` may use. Devices publish through :meth:`publish`."""
 
-    def __init__(self, app: "App", name: str, config: "DeviceConfig") -> None:
+    def __init__(self, app: DeviceHost, name: str, config: "DeviceConfig") -> None:
         self.app = app
         self.name = name
         self.config = config
