@@ -128,7 +128,7 @@ def test_ip_allow_list_covers_the_sensor_defaults():
     nets = [ipaddress.ip_network(a) for a in allowed]
 
     def default(type_name, field):
-        cfg = registry.device(type_name).Config
+        cfg = registry.device(type_name).config
         return next(f.default for f in msgspec.structs.fields(cfg) if f.name == field)
 
     for type_name, field in (("lakibeam", "device_ip"), ("livox", "device_ip"), ("livox", "host"),
