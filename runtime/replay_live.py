@@ -169,10 +169,13 @@ async def replay_through_app(
     progress: Optional[Callable[[int], None]] = None,
     map_session: bool = True,
     on_app: Optional[Callable[[App], None]] = None,
+    extra_feeders: Optional[Dict[str, Callable[[App], Callable[[bytes, float, str], None]]]] = None,
 ) -> Dict[str, Any]:
     """Run ``records`` through an App built from ``cfg`` in replay mode; returns a summary dict
     with the saved session folder (``map.path``), counters and the final status. ``on_app(app)`` is
-    called before the App starts (tests subscribe to topics there)."""
+    called before the App starts (tests subscribe to topics there). ``extra_feeders`` maps a record's
+    device name to ``make(app) -> feed`` for inputs that are not a configured device (a ROS bag's
+    messages, decoded and published by :mod:`runtime.bagsource`)."""
     app = App(cfg, replay=True)
     records = iter(records)
     head = next(records, None)
@@ -193,6 +196,8 @@ async def replay_through_app(
                 if f is not None:
                     feeders[name] = f
                     ctx.health.connected("replay")
+            for name, make in (extra_feeders or {}).items():
+                feeders[name] = make(app)
             if map_session and "map.start" in app.control.handlers:
                 await app.control.call("map.start", {})
             await _feed(app, records, clock, feeders, summary, realtime, progress)

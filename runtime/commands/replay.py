@@ -31,8 +31,10 @@ import msgspec
 import numpy as np
 
 from algos import se2
+from runtime import bagsource
 from runtime import config as config_mod
 from runtime.commands.common import Progress
+from runtime.extras import MissingExtra
 from runtime.settings.sections import ScoutConfig
 
 NAME = "replay"
@@ -114,7 +116,37 @@ class _CarmenSource:
         return self.src.offset
 
 
-FORMATS: List[InputFormat] = [CarmenFormat()]
+class RosbagFormat(InputFormat):
+    name = "rosbag"
+    description = "ROS bag (ROS 1 .bag, ROS 2 .db3/.mcap file or bag folder; needs scout[ros])"
+
+    def sniff(self, path: Path) -> bool:
+        return bagsource.sniff(path) is not None
+
+    def open(self, path: Path, cfg: ScoutConfig) -> Any:
+        """A :class:`_BagSource`; 3D bags (no scan topic) are replayed by :func:`_replay_bag_live`."""
+        return _BagSource(bagsource.BagInput(path, cfg.rosbag))
+
+
+class _BagSource:
+    def __init__(self, bag: Any) -> None:
+        self.bag = bag
+
+    def __iter__(self) -> Any:
+        return self.bag.scan_items()
+
+    def fraction(self) -> float:
+        return float(self.bag.fraction())
+
+    def info(self) -> Dict[str, Any]:
+        return self.bag.info()
+
+    @property
+    def laser_offset(self) -> Any:
+        return self.bag.laser_offset
+
+
+FORMATS: List[InputFormat] = [CarmenFormat(), RosbagFormat()]
 #: Inputs replayed through the live App (runtime.replay_live) rather than an InputFormat.
 LIVE_FORMATS = ("scoutrec", "pcap")
 
@@ -154,6 +186,8 @@ def register(p: argparse.ArgumentParser) -> None:
         help="input format (default: detect from the content): scoutrec = a Scout recording, pcap = a "
         "pcap/pcapng capture, " + ", ".join(f"{f.name} = {f.description}" for f in FORMATS),
     )
+    p.add_argument("--topics", default=None, metavar="T1,T2",
+                   help="ROS bag topics to replay (comma-separated; default: [rosbag] topics, else chosen by type)")
     p.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
                    help="progress: auto = a bar on a terminal, else a line on stderr every few seconds")
     p.set_defaults(func=main)
@@ -185,7 +219,7 @@ def run_folder(out: Path, name: str, when: Optional[_dt.datetime] = None) -> Pat
 
 def _input_name(path: Path) -> str:
     name = path.name
-    for ext in (".bz2", ".gz", ".clf", ".log", ".txt"):
+    for ext in (".bz2", ".gz", ".clf", ".log", ".txt", ".bag", ".db3", ".mcap"):
         if name.endswith(ext):
             name = name[: -len(ext)]
     return name or "replay"
@@ -263,13 +297,16 @@ def main(args: argparse.Namespace) -> int:
     from runtime import mapsave
 
     path = Path(args.input)
-    if not path.is_file():
+    if not (path.is_file() or bagsource.sniff(path) == "dir"):
         print(f"scout replay: {path}: no such file", file=sys.stderr)
         return 1
-    live = _replay_live_input(args, path)
+    live = _replay_live_input(args, path) if path.is_file() else None
     if live is not None:
         return live
     cfg = _load_cfg(args.config)
+    if getattr(args, "topics", None):
+        cfg = msgspec.structs.replace(cfg, rosbag=msgspec.structs.replace(
+            cfg.rosbag, topics=[t.strip() for t in args.topics.split(",") if t.strip()]))
     fmt = detect(path, args.format)
     if fmt is None:
         known = "; ".join(f"{f.name}: {f.description}" for f in FORMATS)
@@ -277,9 +314,17 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         source = fmt.open(path, cfg)
+    except MissingExtra as e:
+        print(f"scout replay: {e}", file=sys.stderr)
+        return 2
     except (OSError, ValueError) as e:
         print(f"scout replay: {path}: {e}", file=sys.stderr)
         return 1
+    except Exception as e:  # noqa: BLE001 - rosbags' reader errors (not a bag, bad index) have no common base
+        print(f"scout replay: {path}: cannot read: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    if isinstance(source, _BagSource) and source.bag.mode != "2d":
+        return _replay_bag_live(args, path, source.bag, cfg)
     mapper = None
     if cfg.mapping.enabled:
         from runtime.tasks.mapping.builder import OfflineMapper
@@ -407,6 +452,43 @@ def _replay_live_input(args: argparse.Namespace, path: Path) -> Optional[int]:
         print("scout replay: no session was saved", file=sys.stderr)
         return 1
     print(m["path"])
+    return 0 if not summary.get("problems") else 1
+
+
+def _replay_bag_live(args: argparse.Namespace, path: Path, bag: Any, cfg: ScoutConfig) -> int:
+    """A bag of point clouds and IMU samples (no scan topic) through the live App, like a Scout
+    recording: :class:`runtime.bagsource.BagInput` publishes them on ``cloud`` / ``imu.livox``, the
+    topics of the Livox device, for the tasks that consume them (cloud-to-scan; 3D odometry)."""
+    import tempfile
+
+    from runtime import loop as loopmod
+    from runtime.replay_live import prepare_config, replay_through_app
+
+    if not bag.mode:
+        print(f"scout replay: {path}: no topic Scout can replay (topics: {', '.join(sorted(bag.by_topic))})", file=sys.stderr)
+        return 1
+    progress = Progress.for_stream(args.progress, "scout replay")
+    with tempfile.TemporaryDirectory(prefix="scout-replay-") as tmp:
+        run_cfg = prepare_config(cfg, Path(args.out), Path(tmp))
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        summary = loopmod.run(replay_through_app(
+            run_cfg, bag.records(), args.realtime, lambda n: progress.update(bag.fraction(), n, f"{n} messages"),
+            extra_feeders={bagsource.DEVICE: lambda app: bag.feeder(app.bus.publish)}),
+            os.environ.get("SCOUT_LOOP", "auto"))
+    progress.close()
+    info = bag.info()
+    c = info["counters"]
+    print(f"scout replay: {summary.get('records', 0)} messages replayed; {c['clouds']} clouds ({c['points']} points), "
+          f"{c['imu']} IMU samples, decode errors {c['decode_errors']}", file=sys.stderr)
+    for p in summary.get("problems", []):
+        print(f"scout replay: {p}", file=sys.stderr)
+    m = summary.get("map") or {}
+    folder = Path(m["path"]) if m.get("path") else run_folder(Path(args.out), _input_name(path))
+    doc = {"input": str(path.resolve()), "format": "rosbag", "input_info": info, "records": summary.get("records", 0)}
+    from drivers.formats import atomic
+
+    atomic.atomic_write(folder / "rosbag.json", (json.dumps(_finite(doc), indent=2) + "\n").encode())
+    print(folder)
     return 0 if not summary.get("problems") else 1
 
 

@@ -16,6 +16,7 @@ from runtime.settings.motor import MotorSettings
 from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.recording import RecordingSettings
+from runtime.settings.rosbag import RosbagSettings
 from runtime.settings.sim import SimSettings
 
 
@@ -37,6 +38,7 @@ class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     motor: MotorSettings = MotorSettings()
     recording: RecordingSettings = RecordingSettings()
     sim: SimSettings = SimSettings()
+    rosbag: RosbagSettings = RosbagSettings()
     profile: Annotated[str, doc("free-form profile name shown in status (handheld, rover, sim)")] = "custom"
     #: Where this config was loaded from (set by the loader, not a key).
     source: str = ""
