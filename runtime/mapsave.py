@@ -34,6 +34,7 @@ from drivers.formats.atomic import (
     content_parts,
     save_error,
 )
+from drivers.formats.foxglove_schemas import SESSION_MCAP, session_mcap
 from drivers.formats.nav2map import PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN, encode_map_yaml, pgm_parts
 from drivers.formats.png import encode_png
 from drivers.formats.preview import PREVIEW_PALETTE, preview_indices, render_preview
@@ -125,6 +126,7 @@ def save_session(
     free_thresh: float = 0.196,
     png: bool = True,
     png_level: int = 1,
+    mcap_max_bytes: int = 0,
 ) -> SaveResult:
     """Write a whole session folder (map.pgm, map.yaml, map.png, trajectory.tum, session.json) as one
     atomic commit; raises :class:`MapSaveError` with the reason when it cannot.
@@ -163,6 +165,13 @@ def save_session(
     timings["png_s"] = t3 - t2
     files[TRAJECTORY] = encode_tum(traj)
     info = dict(meta or {})
+    if mcap_max_bytes > 0:  # session.mcap: the same map and path for Foxglove
+        mc = session_mcap(raster.pgm, raster.origin, raster.resolution, traj, mcap_max_bytes)
+        if mc is not None:
+            files[SESSION_MCAP] = mc
+        else:
+            info["mcap"] = f"not written: the map alone is over mcap_max_bytes ({mcap_max_bytes})"
+        _pause()
     info["map"] = {
         "width": w,
         "height": h,

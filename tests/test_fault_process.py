@@ -44,7 +44,7 @@ from runtime.cli import main
 sys.exit(main(["run", "--config", sys.argv[1]]))
 """
 
-FILES = ["map.pgm", "map.png", "map.yaml", "session.json", "trajectory.tum"]
+FILES = ["map.pgm", "map.png", "map.yaml", "session.json", "session.mcap", "trajectory.tum"]
 
 
 def write_cfg(tmp: Path, ip: str) -> Path:

@@ -80,7 +80,7 @@ def test_map_commands_and_sigterm_while_mapping(tmp_path, loop):
             proc.wait()
     assert "saving session" in err
     names = sorted(p.name for p in folder.iterdir())
-    assert names == ["map.pgm", "map.png", "map.yaml", "session.json", "trajectory.tum"]
+    assert names == ["map.pgm", "map.png", "map.yaml", "session.json", "session.mcap", "trajectory.tum"]
     info = json.loads((folder / "session.json").read_text())
     assert info["saved_because"] == "stop"
     assert os.readlink(tmp_path / "maps" / "latest") == folder.name

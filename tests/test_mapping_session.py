@@ -149,8 +149,8 @@ def test_start_snapshot_stop_writes_a_full_session(tmp_path):
 
     (folder, stop, st, status), rc = run_async(with_app(make_cfg(tmp_path), script))
     assert rc == 0
-    assert sorted(p.name for p in folder.iterdir()) == ["map.pgm", "map.png", "map.yaml", "session.json", "trajectory.tum"]
-    assert stop["files"] == ["map.pgm", "map.png", "map.yaml", "session.json", "trajectory.tum"]
+    assert sorted(p.name for p in folder.iterdir()) == ["map.pgm", "map.png", "map.yaml", "session.json", "session.mcap", "trajectory.tum"]
+    assert stop["files"] == ["map.pgm", "map.png", "map.yaml", "session.json", "session.mcap", "trajectory.tum"]
     # The room's walls are in the map, at the right place.
     m = nav2_load(folder / "map.yaml")
     ox, oy = m["origin"][:2]

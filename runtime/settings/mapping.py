@@ -85,6 +85,13 @@ class MappingSettings(Section, frozen=True, kw_only=True):
     ] = 0.196
     save_png: Annotated[bool, doc("also write map.png, a preview with the trajectory drawn")] = True
     png_compression: Annotated[int, doc("zlib level of map.png (1 fastest .. 9 smallest)", ge=1, le=9)] = 1
+    mcap: Annotated[
+        bool, doc("also write session.mcap (map, trajectory, frames as Foxglove JSON messages; opens in Foxglove)")
+    ] = True
+    mcap_max_bytes: Annotated[
+        int, doc("session.mcap size bound: fewer transforms past it; no file when the map alone is bigger", "bytes",
+                 ge=65536)
+    ] = 67108864
     queue_depth: Annotated[
         int,
         doc(

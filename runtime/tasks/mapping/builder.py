@@ -173,4 +173,5 @@ class OfflineMapper(MapBuilder):
             free_thresh=s.free_thresh,
             png=s.save_png,
             png_level=s.png_compression,
+            mcap_max_bytes=s.mcap_max_bytes if s.mcap else 0,
         )

@@ -43,9 +43,11 @@ def save_job(
     free: float,
     png: bool,
     level: int,
+    mcap_max_bytes: int = 0,
 ) -> mapsave.SaveResult:
     """The worker's part of a save (the whole folder, atomically)."""
-    return mapsave.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level)
+    return mapsave.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level,
+                                mcap_max_bytes=mcap_max_bytes)
 
 
 def remove_session(maps_dir: Path, folder: Path) -> bool:
@@ -102,7 +104,8 @@ async def save(m: "MappingSession", why: str) -> Dict[str, Any]:
         t0 = time.perf_counter()
         try:
             res = await m.in_worker(
-                save_job, folder, m.grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression
+                save_job, folder, m.grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression,
+                s.mcap_max_bytes if s.mcap else 0,
             )
         except atomic.MapSaveError as e:
             m.counters["save_failures"] += 1
