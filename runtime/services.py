@@ -26,6 +26,12 @@ class MappingService(Protocol):
     running: bool
     counters: Dict[str, int]
     last_save: Dict[str, Any]
+    #: the occupancy grid (algos.grid.OccupancyGrid); read it only inside :meth:`in_worker`
+    grid: Any
+
+    async def in_worker(self, fn: Any, *args: Any) -> Any:
+        """Run ``fn(*args)`` on the map worker, serialised with the integration (the live view's map)."""
+        ...
 
     @property
     def state(self) -> str:

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+import msgspec
 import numpy as np
 
 from runtime.commands.common import Progress, nonneg_int, positive_float
@@ -43,6 +44,8 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=positive_float, default=1.0, metavar="N",
                    help="simulated seconds per host second, where the emulators allow it (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--viz", action="store_true",
+                   help="serve the live Foxglove view ([viz] foxglove; needs scout[foxglove]); the URL is printed")
     p.add_argument("--seed", type=nonneg_int, default=0, help="noise/sway seed")
     p.set_defaults(func=main)
 
@@ -73,6 +76,15 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="scout-demo-") as tmp:
         cfg = demo_config(args.profile, out, Path(tmp), args.speed, args.seed)
+        if getattr(args, "viz", False):
+            from runtime.tasks import viz
+
+            problem = viz.require()
+            if problem:
+                print(f"scout demo: {problem}", file=sys.stderr)
+                return 2
+            cfg = msgspec.structs.replace(cfg, viz=msgspec.structs.replace(cfg.viz, foxglove=True))
+            print(f"scout demo: live view on ws://{cfg.viz.host}:{cfg.viz.port} (Foxglove: open connection)", file=sys.stderr)
         logsetup.setup("warning" if not getattr(args, "verbose", 0) else "debug", getattr(args, "verbose", 0))
         summary = loopmod.run(_run(cfg, args), os.environ.get("SCOUT_LOOP") or cfg.runtime.loop)  # type: ignore[arg-type]
     if args.json:

@@ -18,6 +18,7 @@ from runtime.settings.odometry import OdometrySettings
 from runtime.settings.recording import RecordingSettings
 from runtime.settings.rosbag import RosbagSettings
 from runtime.settings.sim import SimSettings
+from runtime.settings.viz import VizSettings
 
 
 class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -39,6 +40,7 @@ class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     recording: RecordingSettings = RecordingSettings()
     sim: SimSettings = SimSettings()
     rosbag: RosbagSettings = RosbagSettings()
+    viz: VizSettings = VizSettings()
     profile: Annotated[str, doc("free-form profile name shown in status (handheld, rover, sim)")] = "custom"
     #: Where this config was loaded from (set by the loader, not a key).
     source: str = ""
