@@ -314,7 +314,7 @@ def test_replay_help_names_every_input(capsys):
     out = " ".join(capsys.readouterr().out.split())
     assert "INPUT: a CARMEN log" not in out
     assert "Scout recording" in out and "pcap" in out and "CARMEN" in out
-    assert re.search(r"--format \{auto,scoutrec,pcap,carmen\}", out)
+    assert re.search(r"--format \{auto,scoutrec,pcap,carmen,rosbag\}", out)
 
 
 def test_replay_format_names_a_kind_the_file_is_not(tmp_path, capsys):

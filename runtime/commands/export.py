@@ -18,6 +18,7 @@ import numpy as np
 
 from drivers.formats import atomic
 from drivers.formats.foxglove_schemas import SESSION_MCAP, session_mcap
+from runtime.commands.common import int_range
 from runtime.settings.mapping import MappingSettings
 
 NAME = "export"
@@ -29,7 +30,7 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("session", metavar="SESSION", help="a session folder (map.pgm, map.yaml, trajectory.tum)")
     p.add_argument("--mcap", action="store_true", help="write SESSION/session.mcap")
     p.add_argument("--force", action="store_true", help="replace an existing session.mcap")
-    p.add_argument("--max-bytes", type=int, default=MappingSettings().mcap_max_bytes, metavar="N",
+    p.add_argument("--max-bytes", type=int_range(65536, 1 << 40), default=MappingSettings().mcap_max_bytes, metavar="N",
                    help="size bound of the file (default: [mapping] mcap_max_bytes)")
     p.set_defaults(func=main)
 

@@ -45,7 +45,8 @@ DESCRIPTION = (
     "record; replayed through the recorded devices' own codecs with the recorded config unless --config "
     "is given), a pcap/pcapng of sensor UDP traffic (needs --config for the devices), or a CARMEN log "
     "(.clf/.log, plain, .bz2 or .gz; FLASER, ROBOTLASER1, ODOM, PARAM; without --config the built-in "
-    "defaults are used). Writes DIR/<name>-<time>/ with trajectory.tum, session.json (and the map "
+    "defaults are used), or a ROS bag (LaserScan + Odometry through the same pipeline; PointCloud2, Livox "
+    "CustomMsg and Imu onto the cloud/imu.livox topics; extra scout[ros]). Writes DIR/<name>-<time>/ with trajectory.tum, session.json (and the map "
     "files when mapping is enabled) and prints that folder."
 )
 
@@ -175,7 +176,7 @@ def detect(path: Path, name: Optional[str] = None) -> Optional[InputFormat]:
 
 
 def register(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", metavar="INPUT", help="recording to replay: a Scout recording (scout record), a pcap of sensor UDP, or a CARMEN .clf/.log (plain, .bz2, .gz)")
+    p.add_argument("input", metavar="INPUT", help="recording to replay: a Scout recording (scout record), a pcap of sensor UDP, a CARMEN .clf/.log (plain, .bz2, .gz), or a ROS bag (.bag, .db3, .mcap, a ROS 2 bag folder; needs scout[ros])")
     p.add_argument("--config", metavar="PATH", default=None, help="config file (default: the built-in defaults)")
     p.add_argument("--out", metavar="DIR", default="replays", help="folder for the per-run output folder (default: ./replays)")
     p.add_argument("--realtime", action="store_true", help="pace the replay by the log's timestamps")
