@@ -16,7 +16,8 @@ mcap_reader = pytest.importorskip("mcap.reader")
 
 from drivers.formats.mcap_writer import McapWriter  # noqa: E402
 from runtime.cli import main as cli_main  # noqa: E402
-from runtime.commands.export import read_pgm, read_tum  # noqa: E402
+from runtime.commands.export import read_tum
+from runtime.sim.mapcheck import read_pgm  # noqa: E402
 from tests.test_rosbag_replay import carmen_slice  # noqa: E402
 
 SCHEMAS = {"/map": "foxglove.Grid", "/trajectory": "foxglove.PosesInFrame", "/tf": "foxglove.FrameTransform",

@@ -9,17 +9,17 @@ is written atomically; an existing session.mcap is replaced only with ``--force`
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 from pathlib import Path
-from typing import Tuple
 
 import numpy as np
 
 from drivers.formats import atomic
 from drivers.formats.foxglove_schemas import SESSION_MCAP, session_mcap
 from runtime.commands.common import int_range
+from runtime.commands.eval import load_tum
 from runtime.settings.mapping import MappingSettings
+from runtime.sim.mapcheck import read_map_yaml, read_pgm
 
 NAME = "export"
 HELP = "write other formats for a saved session folder (--mcap: session.mcap for Foxglove)"
@@ -35,50 +35,12 @@ def register(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=main)
 
 
-def read_pgm(path: Path) -> np.ndarray:
-    """A binary (P5) 8-bit PGM, comments allowed in the header."""
-    data = path.read_bytes()
-    tokens = []
-    pos = 0
-    while len(tokens) < 4:
-        m = re.compile(rb"\s*(#[^\n]*\n|\S+)").match(data, pos)
-        if m is None:
-            raise ValueError(f"{path}: not a PGM")
-        pos = m.end()
-        if not m.group(1).startswith(b"#"):
-            tokens.append(m.group(1))
-    if tokens[0] != b"P5" or int(tokens[3]) > 255:
-        raise ValueError(f"{path}: only 8-bit binary PGM (P5) is supported")
-    w, h = int(tokens[1]), int(tokens[2])
-    pos += 1  # the single whitespace after maxval
-    img = np.frombuffer(data, dtype=np.uint8, count=w * h, offset=pos)
-    return img.reshape(h, w)
-
-
-def read_map_yaml(path: Path) -> Tuple[float, Tuple[float, float]]:
-    """(resolution, (origin x, origin y)) of a Nav2 map.yaml (the flat keys Scout writes)."""
-    res = None
-    origin = None
-    for line in path.read_text().splitlines():
-        k, _, v = line.partition(":")
-        if k.strip() == "resolution":
-            res = float(v)
-        elif k.strip() == "origin":
-            vals = [float(x) for x in v.strip().strip("[]").split(",")]
-            origin = (vals[0], vals[1])
-    if res is None or origin is None:
-        raise ValueError(f"{path}: no resolution/origin")
-    return res, origin
-
-
 def read_tum(path: Path) -> np.ndarray:
-    """trajectory.tum -> (N, 4) [stamp, x, y, yaw]."""
+    """trajectory.tum -> (N, 4) [stamp, x, y, yaw] (empty when the file is missing or empty)."""
     if not path.is_file() or path.stat().st_size == 0:
         return np.zeros((0, 4))
-    a = np.loadtxt(path, ndmin=2)
-    qx, qy, qz, qw = a[:, 4], a[:, 5], a[:, 6], a[:, 7]
-    yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
-    return np.column_stack([a[:, 0], a[:, 1], a[:, 2], yaw])
+    st, poses = load_tum(str(path))
+    return np.column_stack([st, poses]).reshape(-1, 4)
 
 
 def main(args: argparse.Namespace) -> int:
