@@ -24,6 +24,7 @@ import stat
 from pathlib import Path
 from typing import Any, Awaitable, Callable, Dict, Optional
 
+from runtime.aio import wait_for
 from runtime.settings.core import ControlSettings
 
 log = logging.getLogger("scout.control")
@@ -115,7 +116,7 @@ class ControlServer:
         try:
             while True:
                 try:
-                    line = await asyncio.wait_for(reader.readuntil(b"\n"), self.idle_timeout)
+                    line = await wait_for(reader.readuntil(b"\n"), self.idle_timeout)
                 except asyncio.TimeoutError:
                     self.idle_closed += 1
                     log.debug("control connection idle for %g s: closed", self.idle_timeout)
@@ -150,7 +151,7 @@ class ControlServer:
         """Send one reply; False when the client has not read it within idle_timeout (it holds a slot)."""
         writer.write(encode_reply(reply))
         try:
-            await asyncio.wait_for(writer.drain(), self.idle_timeout)
+            await wait_for(writer.drain(), self.idle_timeout)
         except asyncio.TimeoutError:
             self.idle_closed += 1
             return False
