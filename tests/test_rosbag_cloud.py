@@ -21,7 +21,9 @@ from runtime import bagsource  # noqa: E402
 from runtime import replay_live as rl  # noqa: E402
 from runtime.cli import main as cli_main  # noqa: E402
 from runtime.commands.demo import tap_topic  # noqa: E402
-from runtime.emulators import livox as emu  # noqa: E402
+from runtime.emulators.livox.geometry import PACKET_PERIOD_NS  # noqa: E402
+from runtime.emulators.livox.packets import PacketSource  # noqa: E402
+from runtime.emulators.livox.state import EmulatorOptions  # noqa: E402
 from runtime.messages import ImuSample, PointCloud  # noqa: E402
 from runtime.settings.sections import ScoutConfig  # noqa: E402
 from tests.conftest import run_async  # noqa: E402
@@ -41,17 +43,17 @@ def twin_messages() -> Tuple[List[PointCloud], List[ImuSample]]:
         def pose_at(self, t: float) -> Tuple[float, float, float]:
             return (8.25, 9.3, 0.3)
 
-    src = emu.PacketSource(emu.EmulatorOptions(range_noise=0.0), World.default(), Still())
+    src = PacketSource(EmulatorOptions(range_noise=0.0), World.default(), Still())
     dec = lx.LivoxDecoder("mid360", clock_warmup=1)
     pts = src.point_packets(0.0, 1100, 1, 0)
     t = 1000.0
+    out: List[Any] = []
     for i, p in enumerate(pts):
-        t += emu.PACKET_PERIOD_NS * 1e-9
-        dec.feed(p, t)
+        t += PACKET_PERIOD_NS * 1e-9
+        out += dec.feed(p, t)
         if i % 10 == 0:
-            dec.feed(src.imu_packet(i * emu.PACKET_PERIOD_NS * 1e-9), t)
-    dec.flush()
-    out = dec.drain()
+            out += dec.feed(src.imu_packet(i * PACKET_PERIOD_NS * 1e-9), t)
+    out += dec.flush(t)
     return [m for m in out if isinstance(m, PointCloud)], [m for m in out if isinstance(m, ImuSample)]
 
 

@@ -85,6 +85,8 @@ PAIRS = [
             "save_png": "the map file writer",
             "png_compression": "(same)",
             "queue_depth": "the task's mailbox",
+            "mcap": "the session writer (session.mcap)",
+            "mcap_max_bytes": "(same)",
         },
     ),
     Pair(IcpSettings, IcpParams, lambda s: icp_params(OdometrySettings(icp=s))),
