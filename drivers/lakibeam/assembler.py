@@ -1,22 +1,6 @@
-"""Richbeam Lakibeam1 2D LiDAR: sans-IO packet codec, revolution assembler, clock mapping, raw splitter.
+"""The Lakibeam1 revolution assembler: :class:`ScanAssembler` turns packets into fixed-grid
+:class:`~runtime.messages.LaserScan` s (the wire format is in :mod:`drivers.lakibeam.wire`).
 
-Wire facts (../shared/protocols.md §1, from Richbeam's ROS drivers and SDK): one UDP payload is 1206
-bytes: 12 data blocks of 100 bytes, then a u32 LE timestamp in µs (offset 1200) and a u16 LE factory
-word 0x4037 (offset 1204). A block is: u16 flag 0xEEFF, u16 azimuth in 0.01° (0..35999), then 16
-points of {u16 Dist_1 mm, u8 RSSI_1, u16 Dist_2, u8 RSSI_2}. Distance 0 = no valid return (also every
-beam of the blind window outside ``scan_range``): it becomes NaN, never +inf, because it does not
-say that nothing was within range (REP-117: NaN invalid, +inf no return within range; a mapper
-clears free space along +inf beams, and clearing along the blind window's beams erased the walls
-behind the sensor, issue 14); a distance beyond ``range_max`` is +inf. Only the first
-echo is used (the second one is undocumented). Points in a block are evenly spaced; the packet
-timestamp is the time of its first point and points follow at the inter-packet interval / 192.
-
-What this module does with them, and why:
-
-* :func:`decode_packet` validates one datagram (length, factory word, every block flag, azimuths
-  below 36000, block-to-block azimuth steps consistent within the packet) and decodes it with a few
-  numpy operations over the whole packet: no Python loop over points. A block whose azimuth is
-  0xFFFF or >= 36000 is dropped on its own (counted), the rest of the packet is kept.
 * :class:`ScanAssembler` places every return into a **fixed angular grid** of ``N = 360° /
   resolution`` bins (bin ``b`` = device azimuth ``b × resolution``), so every published scan of a
   configuration has the same beam count and angles; a lost packet leaves its bins at NaN, it never
@@ -47,297 +31,39 @@ What this module does with them, and why:
   :class:`ClockMapper` (minimum-delay tracking with bounded drift), from receive times passed in:
   nothing here reads a clock, so replaying recorded bytes with their receive times reproduces every
   scan exactly.
-* :class:`PayloadSplitter` cuts a raw byte stream of concatenated payloads (``scout decode`` input
-  without a pcap) into packets, resynchronising on the documented markers after garbage in time
-  linear in the input.
 """
 
 from __future__ import annotations
 
 import collections
 import math
-import struct
 from dataclasses import dataclass
-from typing import Any, Deque, Dict, List, NamedTuple, Optional, Set, Tuple, Union
+from typing import Any, Deque, Dict, List, Optional, Set, Tuple, Union
 
 import numpy as np
 
+from drivers.lakibeam.clock import ClockMapper
+from drivers.lakibeam.mounting import AzimuthConvention, Mounting
+from drivers.lakibeam.wire import (
+    AZIMUTH_UNITS,
+    BLOCK_POINT_INDEX,
+    BLOCKS,
+    POINTS_PER_BLOCK,
+    POINTS_PER_PACKET,
+    Buffer,
+    Packet,
+    PacketError,
+    decode_packet,
+)
 from runtime.messages import LaserScan
 
-PACKET_SIZE = 1206
-BLOCKS = 12
-BLOCK_SIZE = 100
-POINTS_PER_BLOCK = 16
-POINTS_PER_PACKET = BLOCKS * POINTS_PER_BLOCK
-FACTORY = 0x4037
-BLOCK_FLAG = 0xEEFF
-AZIMUTH_UNITS = 36000  # 0.01° per unit
-FREQUENCIES = (10, 20, 25, 30)
-RESOLUTIONS = (0.25, 0.1)
-
-_POINT_DT = np.dtype([("d1", "<u2"), ("r1", "u1"), ("d2", "<u2"), ("r2", "u1")])
-BLOCK_DT = np.dtype([("flag", "<u2"), ("azimuth", "<u2"), ("points", _POINT_DT, (POINTS_PER_BLOCK,))])
-assert BLOCK_DT.itemsize == BLOCK_SIZE
-_TAIL = struct.Struct("<IH")
-_J = np.arange(POINTS_PER_BLOCK, dtype=np.float64)
+# every point of a packet: its index (float64, for times) and its bin offset (int64, on the grid)
 _N_IDX = np.arange(POINTS_PER_PACKET, dtype=np.float64)
 _N_INT = np.arange(POINTS_PER_PACKET, dtype=np.int64)
-_FLAG_BYTES = struct.pack("<H", BLOCK_FLAG)
-_FACTORY_BYTES = struct.pack("<H", FACTORY)
 
-Buffer = Union[bytes, bytearray, memoryview]
-
-
-class PacketError(ValueError):
-    """A datagram the codec refuses; ``reason`` is the counter it is filed under."""
-
-    def __init__(self, reason: str, detail: str = "") -> None:
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
-
-
-class Packet(NamedTuple):
-    """One validated packet.
-
-    ``ref_block`` is the first block with a usable azimuth and ``ref_azimuth`` its azimuth (0.01°);
-    ``offsets`` (192,) float64 are each point's azimuth minus ``ref_azimuth`` in 0.01° units (NaN for
-    points of dropped blocks; points before ``ref_block`` are NaN too); ``step`` is the azimuth step
-    between consecutive points (0.01°). ``dist`` (192,) uint16 mm and ``rssi`` (192,) uint8 are the
-    first echo, point ``n`` = block ``n // 16``, point ``n % 16``.
-    """
-
-    timestamp: int
-    ref_block: int
-    ref_azimuth: int
-    step: float
-    offsets: np.ndarray
-    dist: np.ndarray
-    rssi: np.ndarray
-    bad_blocks: int
-    #: every block exactly one (equal) step after the previous one: the offsets are exact multiples
-    uniform: bool = False
-
-
-def decode_packet(data: Buffer, step_tolerance: float = 0.1) -> Packet:
-    """Validate and decode one 1206-byte payload; raises :class:`PacketError` with a reason.
-
-    ``step_tolerance`` is the allowed relative deviation of each block-to-block azimuth step from
-    the packet's median step (a block out of sequence means a corrupt or spliced packet).
-    """
-    if len(data) != PACKET_SIZE:
-        raise PacketError("bad_length", str(len(data)))
-    ts, factory = _TAIL.unpack_from(data, 1200)
-    if factory != FACTORY:
-        raise PacketError("bad_factory", f"0x{factory:04x}")
-    words = np.frombuffer(data, "<u2", BLOCKS * BLOCK_SIZE // 2)
-    if not (words[0::50] == BLOCK_FLAG).all():
-        raise PacketError("bad_flag")
-    az = words[1::50].astype(np.int64)
-    blocks = np.frombuffer(data, BLOCK_DT, BLOCKS)
-    pts = blocks["points"]
-    if az.max() < AZIMUTH_UNITS:
-        d = (az[1:] - az[:-1]) % AZIMUTH_UNITS
-        lo, hi = int(d.min()), int(d.max())
-        if lo == hi:  # the normal case: every block one step further
-            step_b = float(lo)
-        else:
-            step_b = float(np.sort(d)[5])
-            if np.abs(d - step_b).max() > max(2.0, step_tolerance * step_b):
-                raise PacketError("azimuth_sequence")
-        if step_b <= 0:
-            raise PacketError("azimuth_sequence")
-        rel_b = (az - az[0]) % AZIMUTH_UNITS
-        offsets = (rel_b[:, None] + _J[None, :] * (step_b / POINTS_PER_BLOCK)).reshape(-1)
-        uniform = lo == hi
-        return Packet(int(ts), 0, int(az[0]), step_b / POINTS_PER_BLOCK, offsets, pts["d1"].reshape(-1), pts["r1"].reshape(-1), 0, uniform)
-    valid = az < AZIMUTH_UNITS
-    idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        raise PacketError("no_valid_azimuth")
-    m = int(idx[0])
-    rel_b = ((az - az[m]) % AZIMUTH_UNITS).astype(np.float64)
-    if idx.size >= 2:
-        gaps = np.diff(idx)
-        d = (np.diff(az[idx]) % AZIMUTH_UNITS) / gaps
-        step_b = float(np.median(d))
-        if step_b <= 0 or np.abs(d - step_b).max() > max(2.0, step_tolerance * step_b):
-            raise PacketError("azimuth_sequence")
-    else:
-        step_b = math.nan  # one usable block: the step is taken from the assembler's grid
-    rel_b[~valid] = np.nan
-    st = step_b / POINTS_PER_BLOCK
-    # with a single usable block the in-block spacing is unknown here: the assembler adds j·step
-    offsets = (rel_b[:, None] + _J[None, :] * (0.0 if math.isnan(st) else st)).reshape(-1)
-    return Packet(int(ts), m, int(az[m]), st, offsets, pts["d1"].reshape(-1), pts["r1"].reshape(-1), int(BLOCKS - idx.size), False)
-
-
-def encode_packet(
-    azimuths: np.ndarray,
-    dist_mm: np.ndarray,
-    rssi: np.ndarray,
-    timestamp: int,
-    dist2_mm: Optional[np.ndarray] = None,
-    rssi2: Optional[np.ndarray] = None,
-) -> bytes:
-    """Build one payload: ``azimuths`` (12,) in 0.01°, ``dist_mm``/``rssi`` (12, 16) or (192,).
-
-    Used by the emulator and tests; the layout is the one :func:`decode_packet` reads.
-    """
-    out = np.zeros(BLOCKS, dtype=BLOCK_DT)
-    out["flag"] = BLOCK_FLAG
-    out["azimuth"] = np.asarray(azimuths, dtype=np.int64).reshape(BLOCKS)
-    out["points"]["d1"] = np.asarray(dist_mm).reshape(BLOCKS, POINTS_PER_BLOCK)
-    out["points"]["r1"] = np.asarray(rssi).reshape(BLOCKS, POINTS_PER_BLOCK)
-    if dist2_mm is not None:
-        out["points"]["d2"] = np.asarray(dist2_mm).reshape(BLOCKS, POINTS_PER_BLOCK)
-    if rssi2 is not None:
-        out["points"]["r2"] = np.asarray(rssi2).reshape(BLOCKS, POINTS_PER_BLOCK)
-    return out.tobytes() + _TAIL.pack(timestamp & 0xFFFFFFFF, FACTORY)
-
-
-def looks_like_packet(buf: Buffer, at: int = 0) -> bool:
-    """The documented markers (12 block flags, factory word) are where a packet at ``at`` has them."""
-    if len(buf) - at < PACKET_SIZE:
-        return False
-    for k in range(BLOCKS):
-        o = at + k * BLOCK_SIZE
-        if buf[o] != 0xFF or buf[o + 1] != 0xEE:
-            return False
-    return buf[at + 1204] == 0x37 and buf[at + 1205] == 0x40
-
-
-class PayloadSplitter:
-    """Cuts a byte stream of concatenated 1206-byte payloads into packets, resyncing after garbage.
-
-    Bytes that cannot start a packet are dropped and counted in ``rejected_bytes``. Each byte is
-    examined a bounded number of times (a read position moves forward, the buffer is compacted once
-    per :meth:`feed`), so the worst case is linear in the input and the buffer never holds more than
-    one packet's worth beyond the newest chunk.
-    """
-
-    def __init__(self) -> None:
-        self._buf = bytearray()
-        self.rejected_bytes = 0
-        self.packets = 0
-
-    def feed(self, chunk: Buffer) -> List[bytes]:
-        buf = self._buf
-        buf += chunk
-        out: List[bytes] = []
-        pos = 0
-        n = len(buf)
-        while n - pos >= PACKET_SIZE:
-            if looks_like_packet(buf, pos):
-                out.append(bytes(buf[pos : pos + PACKET_SIZE]))
-                pos += PACKET_SIZE
-                continue
-            nxt = buf.find(_FLAG_BYTES, pos + 1)
-            if nxt < 0:
-                keep_from = max(pos + 1, n - 1)  # a trailing 0xFF may start the next flag
-                self.rejected_bytes += keep_from - pos
-                pos = keep_from
-                break
-            self.rejected_bytes += nxt - pos
-            pos = nxt
-        del buf[:pos]
-        self.packets += len(out)
-        return out
-
-    def pending(self) -> int:
-        """Bytes held back waiting for the rest of a packet."""
-        return len(self._buf)
-
-    def finish(self) -> int:
-        """End of input: whatever is left cannot be a packet; returns and counts those bytes."""
-        n = len(self._buf)
-        self.rejected_bytes += n
-        self._buf.clear()
-        return n
-
-
-class ClockMapper:
-    """Maps sensor seconds onto host monotonic seconds from (sensor time, receive time) pairs.
-
-    ``recv − sensor`` is the clock offset plus a network/stack delay that is never negative, so the
-    smallest value seen is the best offset estimate. A new minimum is adopted at once; otherwise the
-    estimate creeps up by at most ``drift`` seconds per sensor second (crystal drift, ~100 ppm), so a
-    burst of late packets (a loop stall) cannot drag the stamps late. When every sample for
-    ``reset_after`` sensor seconds sits more than ``jump`` above the estimate, steadily (not falling
-    by more than ``jump`` meanwhile), the sensor clock was reset or jumped: the estimate restarts
-    (counted in ``resets``). A falling excess is a socket backlog draining after a stall of this
-    process, not a clock step: restarting on it would map the backlog's packets onto the moment they
-    were read and squeeze seconds of scans into milliseconds of stamps (issue 10: the odometry's
-    constant-velocity model then saw tens of m/s and the pose ran away).
-    """
-
-    def __init__(self, drift: float = 1e-4, jump: float = 0.05, reset_after: float = 0.5) -> None:
-        self.drift = drift
-        self.jump = jump
-        self.reset_after = reset_after
-        self.offset: Optional[float] = None
-        self._last: Optional[float] = None
-        self._above_since: Optional[float] = None
-        self._above_ref = math.inf  # the excess offset when the window at _above_since began
-        self.resets = 0
-
-    def update(self, sensor_s: float, recv: float) -> None:
-        d = recv - sensor_s
-        if self.offset is None or self._last is None:
-            self.offset = d
-            self._last = sensor_s
-            return
-        elapsed = max(0.0, sensor_s - self._last)
-        self._last = sensor_s
-        if d <= self.offset:
-            self.offset = d
-            self._above_since = None
-            return
-        self.offset += min(d - self.offset, self.drift * elapsed)
-        if d - self.offset > self.jump:
-            if self._above_since is None or d < self._above_ref - self.jump:
-                # the first sample above, or the excess fell by more than ``jump`` since the window
-                # began (a backlog draining): start the window again
-                self._above_since = sensor_s
-                self._above_ref = d
-            elif sensor_s - self._above_since >= self.reset_after:
-                self.offset = d
-                self._above_since = None
-                self.resets += 1
-        else:
-            self._above_since = None
-
-    def to_host(self, sensor_s: float) -> float:
-        return sensor_s + (self.offset if self.offset is not None else 0.0)
-
-    def reset(self) -> None:
-        self.offset = None
-        self._last = None
-        self._above_since = None
-
-
-@dataclass(frozen=True)
-class Mounting:
-    """Where the sensor sits in base_link: position (m), yaw (rad), and whether it is upside down.
-
-    ``upside_down`` means rolled by 180° about the sensor's own x axis (its y and z flip), applied
-    before ``yaw``. A sensor flipped about its y axis instead is the same plus ``yaw`` += π.
-    """
-
-    x: float = 0.0
-    y: float = 0.0
-    yaw: float = 0.0
-    upside_down: bool = False
-
-
-@dataclass(frozen=True)
-class AzimuthConvention:
-    """How device azimuth θ maps to an angle in the sensor's own frame: ``zero + sense·θ`` (rad).
-
-    Default: Richbeam's scan node (θ − 180°, counter-clockwise); see the module docstring.
-    """
-
-    zero: float = -math.pi
-    sense: int = 1  # +1: azimuth grows counter-clockwise seen from above; -1: clockwise
+# what ScanAssembler._sequence says about a packet besides where it falls
+_DROP = "drop"  # duplicate, reordered or late: nothing to place
+_AGAIN = "again"  # the stream restarted: place the packet afresh
 
 
 @dataclass(frozen=True)
@@ -512,7 +238,7 @@ class ScanAssembler:
         step = pk.step
         if math.isnan(step):
             step = float(self.bin_units)
-            offsets = pk.offsets + np.tile(_J * step, BLOCKS)
+            offsets = pk.offsets + np.tile(BLOCK_POINT_INDEX * step, BLOCKS)
         else:
             offsets = pk.offsets
             if abs(step - self.bin_units) > 0.2 * self.bin_units:
@@ -521,68 +247,95 @@ class ScanAssembler:
         return self._place(pk, offsets, recv)
 
     def _place(self, pk: Packet, offsets: np.ndarray, recv: float) -> List[LaserScan]:
-        c = self.c
+        """Sequence one decoded packet in the stream, then write its points into the open turn(s).
+
+        Steps: :meth:`_sequence` (gap, duplicate, reordering, clock restart, azimuth jump: where the
+        packet falls, or that it is dropped or the stream restarts), :meth:`_commit` (the sequencing
+        state, the rotation rate, the clock mapping), :meth:`_packet_points` (every point's unwrapped
+        bin and time), :meth:`_fill` (cutting the points into revolutions).
+        """
         out: List[LaserScan] = []
-        n = self.n
-        g_ref = int(round(pk.ref_azimuth / self.bin_units)) % n
         key = (pk.timestamp, pk.ref_azimuth)
         if self._have and recv - self._last_recv > self.params.max_gap:
-            c["gaps"] += 1
-            seed = self._clock_carry(pk.timestamp, recv)
-            self._abandon(out, recv)
-            self._reset_stream()
-            self._clock_seed = seed
+            self._restart_after_gap(pk.timestamp, out, recv)
+        where = self._sequence(pk, key, out, recv)
+        if where is _DROP:
+            return out
+        if where is _AGAIN:
+            return out + self._place(pk, offsets, recv)
+        assert isinstance(where, tuple)
+        t_unw, t_ref, u_ref = where
+        inv_rate = self._commit(pk, key, t_unw, t_ref, u_ref, recv)
+        u, t, d, r = self._packet_points(pk, offsets, t_unw, u_ref, inv_rate)
+        self._fill(u, t, d, r, out, recv)
+        return out
+
+    def _restart_after_gap(self, timestamp: int, out: List[LaserScan], recv: float) -> None:
+        """A gap in the stream (receive silence or sensor time): judge the open turn, start afresh,
+        and carry the clock mapping over when the sensor clock ran on (:meth:`_clock_carry`)."""
+        self.c["gaps"] += 1
+        seed = self._clock_carry(timestamp, recv)
+        self._abandon(out, recv)
+        self._reset_stream()
+        self._clock_seed = seed
+
+    def _restart(self, out: List[LaserScan], recv: float) -> str:
+        """The stream broke (clock reset, azimuth jump): judge the open turn and take it up afresh."""
+        self._abandon(out, recv)
+        self._reset_stream()
+        return _AGAIN
+
+    def _sequence(
+        self, pk: Packet, key: Tuple[int, int], out: List[LaserScan], recv: float
+    ) -> Union[Tuple[int, float, int], str]:
+        """Where ``pk`` falls in the stream: (unwrapped µs of its timestamp, µs of its reference point,
+        unwrapped bin of its reference point), or ``_DROP`` (duplicate, reordered, late) or ``_AGAIN``
+        (the stream restarted: place the packet afresh). Counts what it finds."""
+        c = self.c
+        n = self.n
+        g_ref = int(round(pk.ref_azimuth / self.bin_units)) % n
         if not self._have:
-            t_unw = 0
-            t_ref = float(pk.ref_block * POINTS_PER_BLOCK) / self._rate
-            u_ref = g_ref
             self._rev = 0
-        else:
-            dt_raw = ((pk.timestamp - self._ts_raw + 0x80000000) & 0xFFFFFFFF) - 0x80000000
-            if key in self._recent_set:
-                c["duplicates"] += 1
-                return out
-            if dt_raw < 0:
-                # UDP reorders by a few packets; far older, or many in a row, is a clock restart
-                self._backwards += 1
-                if dt_raw < -self.REORDER_WINDOW or self._backwards > 32:
-                    c["clock_resets"] += 1
-                    self._abandon(out, recv)
-                    self._reset_stream()
-                    return out + self._place(pk, offsets, recv)
-                back = (self._u_ref - g_ref) % n
-                if self._rev_open and self._u_ref - back >= self._rev * n:
-                    c["reordered"] += 1
-                    self._rev_tainted = True
-                else:
-                    c["late"] += 1
-                return out
-            self._backwards = 0
-            if dt_raw > 2_000_000:  # two seconds of sensor time without packets: take it up afresh
-                c["gaps"] += 1
-                seed = self._clock_carry(pk.timestamp, recv)
-                self._abandon(out, recv)
-                self._reset_stream()
-                self._clock_seed = seed
-                return out + self._place(pk, offsets, recv)
-            t_unw = self._t_unw + dt_raw
-            t_ref = t_unw + pk.ref_block * POINTS_PER_BLOCK / self._rate
-            fwd = (g_ref - self._u_ref) % n
-            dt = t_ref - self._t_ref
-            if dt_raw == 0:
-                c["timestamp_stalls"] += 1
-                k = 0
+            return 0, float(pk.ref_block * POINTS_PER_BLOCK) / self._rate, g_ref
+        dt_raw = ((pk.timestamp - self._ts_raw + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+        if key in self._recent_set:
+            c["duplicates"] += 1
+            return _DROP
+        if dt_raw < 0:
+            # UDP reorders by a few packets; far older, or many in a row, is a clock restart
+            self._backwards += 1
+            if dt_raw < -self.REORDER_WINDOW or self._backwards > 32:
+                c["clock_resets"] += 1
+                return self._restart(out, recv)
+            back = (self._u_ref - g_ref) % n
+            if self._rev_open and self._u_ref - back >= self._rev * n:
+                c["reordered"] += 1
+                self._rev_tainted = True
             else:
-                p = dt * self._rate
-                k = max(0, int(round((p - fwd) / n)))
-                err = abs(fwd + k * n - p)
-                if self._rate_learned and err > n / 4:
-                    c["azimuth_jumps"] += 1
-                    self._abandon(out, recv)
-                    self._reset_stream()
-                    return out + self._place(pk, offsets, recv)
-            u_ref = self._u_ref + fwd + k * n
-        # commit the sequencing state
+                c["late"] += 1
+            return _DROP
+        self._backwards = 0
+        if dt_raw > 2_000_000:  # two seconds of sensor time without packets: take it up afresh
+            self._restart_after_gap(pk.timestamp, out, recv)
+            return _AGAIN
+        t_unw = self._t_unw + dt_raw
+        t_ref = t_unw + pk.ref_block * POINTS_PER_BLOCK / self._rate
+        fwd = (g_ref - self._u_ref) % n
+        dt = t_ref - self._t_ref
+        if dt_raw == 0:
+            c["timestamp_stalls"] += 1
+            k = 0
+        else:
+            p = dt * self._rate
+            k = max(0, int(round((p - fwd) / n)))
+            err = abs(fwd + k * n - p)
+            if self._rate_learned and err > n / 4:
+                c["azimuth_jumps"] += 1
+                return self._restart(out, recv)
+        return t_unw, t_ref, self._u_ref + fwd + k * n
+
+    def _commit(self, pk: Packet, key: Tuple[int, int], t_unw: int, t_ref: float, u_ref: int, recv: float) -> float:
+        """Accept ``pk``: the sequencing state, the rotation rate, the clock mapping; returns µs per bin."""
         self._have = True
         self._ts_raw = pk.timestamp
         self._t_unw = t_unw
@@ -594,7 +347,7 @@ class ScanAssembler:
             self._recent_set.discard(self._recent[0])
         self._recent.append(key)
         self._recent_set.add(key)
-        c["accepted"] += 1
+        self.c["accepted"] += 1
         # rotation rate (bins per µs) over a baseline of up to RATE_BASELINE µs: long enough that the
         # 1 µs timestamp quantum does not matter, short enough to follow a change of scan frequency
         anchors = self._anchors
@@ -614,18 +367,27 @@ class ScanAssembler:
             if self.clock.offset is not None and self._clock_seed < self.clock.offset:
                 self.clock.offset = self._clock_seed
             self._clock_seed = None
-        # every point's unwrapped bin and time
+        return inv_rate
+
+    def _packet_points(
+        self, pk: Packet, offsets: np.ndarray, t_unw: int, u_ref: int, inv_rate: float
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every point's unwrapped bin, time (µs), distance (mm) and RSSI (points of dropped blocks left out)."""
         if pk.uniform and pk.step == self.bin_units and pk.ref_azimuth % self.bin_units == 0:
             u = u_ref + _N_INT  # on the grid exactly: consecutive bins
             t = t_unw + _N_IDX * inv_rate
-            d = pk.dist
-            r = pk.rssi
-        else:
-            ok = ~np.isnan(offsets)
-            u = u_ref + np.rint(offsets[ok] / self.bin_units).astype(np.int64)
-            t = t_unw + _N_IDX[ok] * inv_rate
-            d = pk.dist[ok]
-            r = pk.rssi[ok]
+            return u, t, pk.dist, pk.rssi
+        ok = ~np.isnan(offsets)
+        u = u_ref + np.rint(offsets[ok] / self.bin_units).astype(np.int64)
+        t = t_unw + _N_IDX[ok] * inv_rate
+        return u, t, pk.dist[ok], pk.rssi[ok]
+
+    def _fill(
+        self, u: np.ndarray, t: np.ndarray, d: np.ndarray, r: np.ndarray, out: List[LaserScan], recv: float
+    ) -> None:
+        """Write the points into the open turn, closing it where they cross into the next one."""
+        c = self.c
+        n = self.n
         rev_lo = int(u[0] // n)
         rev_hi = int(u[-1] // n)
         if rev_lo < self._rev:
@@ -634,7 +396,7 @@ class ScanAssembler:
             keep = ~old
             u, t, d, r = u[keep], t[keep], d[keep], r[keep]
             if u.size == 0:
-                return out
+                return
             rev_lo = self._rev
         if self._rev_open and rev_lo > self._rev:
             self._close(out, recv)  # the wrap fell between the previous packet and this one
@@ -652,7 +414,6 @@ class ScanAssembler:
             self._write(u[split:] - rev_hi * n, t[split:], d[split:], r[split:])
         if int(u[-1]) == (self._rev + 1) * n - 1:  # the turn's last bin is in: publish now
             self._close(out, recv)
-        return out
 
     def _write(self, b: np.ndarray, t: np.ndarray, d: np.ndarray, r: np.ndarray) -> None:
         if b.size == 0:
@@ -735,11 +496,6 @@ class ScanAssembler:
         out: List[LaserScan] = []
         self._abandon(out, recv)
         return out
-
-
-def nominal_packet_rate(frequency: float, resolution: float) -> float:
-    """Packets per second at ``frequency`` Hz and ``resolution`` degrees (192 points per packet)."""
-    return frequency * (360.0 / resolution) / POINTS_PER_PACKET
 
 
 def describe_rejections(stats: Dict[str, Any]) -> str:
