@@ -606,7 +606,7 @@ def test_decode_frames_are_assembled_per_sender(tmp_path, capsys):
     """issue 14: with two Mid-360s in one capture, --frames builds each sender's frames apart."""
     pts, imu = capture_packets()
     path = tmp_path / "two.pcap"
-    from runtime.pcap import PcapWriter
+    from drivers.formats.pcap import PcapWriter
 
     other = "192.168.1.77"
     with PcapWriter(str(path)) as w:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
@@ -57,17 +58,127 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=nonneg_int, default=0, help="noise seed")
 
 
-def run(args: argparse.Namespace) -> Dict[str, Any]:
-    from algos import se2
+@dataclass
+class _Rig:
+    """The soak's service-side 2D chain without the loop: twin -> feeder -> bus -> pipeline -> mapper."""
+
+    lid: Any
+    feed: Any
+    sub: Any
+    pipe: Any
+    mapper: Any
+
+    @classmethod
+    def build(cls, cfg: Any, world: Any, sc: Any, seed: int) -> "_Rig":
+        from runtime import registry
+        from runtime.app import App
+        from runtime.devices.base import DeviceContext
+        from runtime.emulators.lakibeam import LakibeamEmulator
+        from runtime.pipeline2d import Pipeline2D
+        from runtime.tasks.mapping.builder import OfflineMapper
+
+        app = App(cfg)
+        name = "lidar"
+        ctx = DeviceContext(app, name, cfg.enabled_devices()[name])
+        feed = registry.device("lakibeam").feeder(ctx)
+        sub = app.bus.subscribe("scan", "odometry", depth=8, policy="latest")
+        pipe = Pipeline2D(cfg.odometry, cfg.deskew)
+        mapper = OfflineMapper(cfg.mapping)
+        pipe.on_registered.append(mapper.add)
+        lid = LakibeamEmulator(world, sc, ("127.0.0.1", 9), frequency=10, resolution=0.25, keep_truth=0, seed=seed,
+                               timestamp_start=2**32 - 30_000_000)
+        lid.reset_timeline(0.0)
+        return cls(lid, feed, sub, pipe, mapper)
+
+
+@dataclass
+class _Errors:
+    """The estimate against the simulator's truth (aligned to it at the first scan), per window, and
+    the failed matches."""
+
+    sc: Any
+    halts: int
+    align: Any = None
+    err_now: float = math.nan
+    err_max: float = 0.0
+    err_max_at: float = math.nan
+    failed_at: List[float] = field(default_factory=list)
+    obstacle_scans: int = 0
+
+    def add(self, scan: Any, pose: Any, failed: bool) -> None:
+        from algos import se2
+
+        t = scan.stamp - HOST0
+        if self.halts and self.sc.world.active(t):
+            self.obstacle_scans += 1
+        if failed and len(self.failed_at) < 100:
+            self.failed_at.append(round(t, 2))
+        gt = self.sc.pose_at(t)
+        if self.align is None:
+            self.align = se2.compose(np.asarray(gt), se2.inverse(pose))
+        e = se2.compose(self.align, pose)
+        self.err_now = math.hypot(e[0] - gt[0], e[1] - gt[1])
+        if self.err_now > self.err_max:
+            self.err_max, self.err_max_at = self.err_now, t
+
+
+def _row(t: float, rig: _Rig, errs: _Errors) -> Dict[str, Any]:
+    """The sizes of everything that grows with the map, and the estimate's error, at simulated ``t``."""
+    od = rig.pipe.odometry
+    g = rig.mapper.grid
+    b = g.observed_bounds()
+    return {
+        "t_s": round(t, 1),
+        "archive": len(od.archive),
+        "archive_mb": round(od.archive_bytes() / 2**20, 2),
+        "tiles": len(g.tiles),
+        "grid_mb": round(g.memory_bytes() / 2**20, 2),
+        "map_box_cells": 0 if b is None else (b[2] - b[0] + 1) * (b[3] - b[1] + 1),
+        "trajectory": len(rig.mapper.trajectory),
+        "err_m": round(errs.err_now, 3),
+        "err_max_m": round(errs.err_max, 3),
+        "err_max_at_s": round(errs.err_max_at, 1),
+        "failed_matches": int(od.counters.get("failed", 0)),
+        "revisit_snaps": int(od.counters.get("revisit_snaps", 0)),
+    }
+
+
+def _drive(rig: _Rig, errs: _Errors, clock: List[float], seconds: float, window: float) -> List[Dict[str, Any]]:
+    """Feed the twin's packets up to simulated ``seconds``, every scan through the pipeline; a row
+    per ``window`` of simulated time (and one at the end unless the last window nearly reached it)."""
     from drivers import lakibeam as lk
-    from runtime import registry
-    from runtime.app import App
+
+    npp = lk.POINTS_PER_PACKET
+    p0 = 0
+    rows: List[Dict[str, Any]] = []
+    next_t = window
+    pipe = rig.pipe
+    while True:
+        t_last = rig.lid._point_time(p0 + npp - 1)
+        if t_last >= seconds:
+            break
+        clock[0] = t_last
+        rig.feed(rig.lid.packet(p0), HOST0 + t_last + 0.0002, "")
+        p0 += npp
+        for scan in rig.sub.drain():
+            nfail = pipe.odometry.counters.get("failed", 0)
+            pe = pipe.process(scan)
+            if pe is None:
+                continue
+            errs.add(scan, pe.pose, pipe.odometry.counters.get("failed", 0) != nfail)
+        if t_last >= next_t:
+            rows.append(_row(t_last, rig, errs))
+            errs.err_max = 0.0
+            next_t += window
+    if not rows or rows[-1]["t_s"] < seconds - window / 2:
+        rows.append(_row(seconds, rig, errs))
+    return rows
+
+
+def run(args: argparse.Namespace) -> Dict[str, Any]:
+    """Build the scenario and the chain (:class:`_Rig`), drive it (:func:`_drive`), judge the rows."""
     from runtime.bench._common import rover_real_config
-    from runtime.devices.base import DeviceContext
-    from runtime.emulators.lakibeam import LakibeamEmulator
-    from runtime.pipeline2d import Pipeline2D
     from runtime.sim.scenario import build_scenario
-    from runtime.tasks.mapping.builder import OfflineMapper
     import tempfile
 
     seconds = float(getattr(args, "seconds", 1800.0))
@@ -86,81 +197,13 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                            on=float(getattr(args, "on", 0.6)), t0=0.0, clock=sc.now)
     with tempfile.TemporaryDirectory(prefix="scout-soak-offline-") as d:
         cfg = rover_real_config(Path(d), {"lakibeam": {"dest_port": 9, "ip": "127.0.0.2"}})
-        app = App(cfg)
-        name = "lidar"
-        ctx = DeviceContext(app, name, cfg.enabled_devices()[name])
-        feed = registry.device("lakibeam").feeder(ctx)
-        sub = app.bus.subscribe("scan", "odometry", depth=8, policy="latest")
-        pipe = Pipeline2D(cfg.odometry, cfg.deskew)
-        mapper = OfflineMapper(cfg.mapping)
-        pipe.on_registered.append(mapper.add)
-        lid = LakibeamEmulator(world, sc, ("127.0.0.1", 9), frequency=10, resolution=0.25, keep_truth=0, seed=seed,
-                               timestamp_start=2**32 - 30_000_000)
-        lid.reset_timeline(0.0)
-        npp = lk.POINTS_PER_PACKET
-        p0 = 0
-        align: Any = None
-        rows: List[Dict[str, Any]] = []
-        err_max = 0.0
-        err_max_at = math.nan
-        err_now = math.nan
-        failed_at: List[float] = []
-        obstacle_scans = 0
-        next_t = window
+        rig = _Rig.build(cfg, world, sc, seed)
+        errs = _Errors(sc, halts)
         w0 = time.perf_counter()
         c0 = time.process_time()
-
-        def row(t: float) -> Dict[str, Any]:
-            od = pipe.odometry
-            g = mapper.grid
-            b = g.observed_bounds()
-            return {
-                "t_s": round(t, 1),
-                "archive": len(od.archive),
-                "archive_mb": round(od.archive_bytes() / 2**20, 2),
-                "tiles": len(g.tiles),
-                "grid_mb": round(g.memory_bytes() / 2**20, 2),
-                "map_box_cells": 0 if b is None else (b[2] - b[0] + 1) * (b[3] - b[1] + 1),
-                "trajectory": len(mapper.trajectory),
-                "err_m": round(err_now, 3),
-                "err_max_m": round(err_max, 3),
-                "err_max_at_s": round(err_max_at, 1),
-                "failed_matches": int(od.counters.get("failed", 0)),
-                "revisit_snaps": int(od.counters.get("revisit_snaps", 0)),
-            }
-
-        while True:
-            t_last = lid._point_time(p0 + npp - 1)
-            if t_last >= seconds:
-                break
-            clock[0] = t_last
-            feed(lid.packet(p0), HOST0 + t_last + 0.0002, "")
-            p0 += npp
-            for scan in sub.drain():
-                nfail = pipe.odometry.counters.get("failed", 0)
-                pe = pipe.process(scan)
-                if pe is None:
-                    continue
-                if halts and sc.world.active(scan.stamp - HOST0):
-                    obstacle_scans += 1
-                if pipe.odometry.counters.get("failed", 0) != nfail and len(failed_at) < 100:
-                    failed_at.append(round(scan.stamp - HOST0, 2))
-                gt = sc.pose_at(scan.stamp - HOST0)
-                if align is None:
-                    align = se2.compose(np.asarray(gt), se2.inverse(pe.pose))
-                e = se2.compose(align, pe.pose)
-                err_now = math.hypot(e[0] - gt[0], e[1] - gt[1])
-                if err_now > err_max:
-                    err_max, err_max_at = err_now, scan.stamp - HOST0
-            if t_last >= next_t:
-                rows.append(row(t_last))
-                err_max = 0.0
-                next_t += window
-        if not rows or rows[-1]["t_s"] < seconds - window / 2:
-            rows.append(row(seconds))
-        g = mapper.grid
-        g.classify()  # a save writes the active window back into tiles: count them as a save would see them
-        final = row(seconds)
+        rows = _drive(rig, errs, clock, seconds, window)
+        rig.mapper.grid.classify()  # a save writes the active window back into tiles: count them as a save would see them
+        final = _row(seconds, rig, errs)
         cpu = time.process_time() - c0
         wall = time.perf_counter() - w0
     mid = rows[(len(rows) - 1) // 2]
@@ -173,13 +216,13 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "window_s": window,
         "popup": [float(getattr(args, "period", 1.2)), float(getattr(args, "on", 0.6))] if popup_on else None,
         "halts_per_lap": halts,
-        "scans_with_obstacle": obstacle_scans,
+        "scans_with_obstacle": errs.obstacle_scans,
         "lap_s": round(sc.trajectory.duration, 3),
         "per_window": rows,
         "after_save": {k: final[k] for k in ("tiles", "grid_mb")},
-        "odometry_counters": dict(pipe.odometry.counters),
-        "failed_match_reasons": dict(pipe.odometry.fail_reasons),
-        "failed_match_times_s": failed_at,
+        "odometry_counters": dict(rig.pipe.odometry.counters),
+        "failed_match_reasons": dict(rig.pipe.odometry.fail_reasons),
+        "failed_match_times_s": errs.failed_at,
         "processing_cpu_s": round(cpu, 1),
         "processing_wall_s": round(wall, 1),
         "speed_vs_real_time_cpu": round(seconds / max(cpu, 1e-9), 1),
