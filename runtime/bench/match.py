@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -74,15 +74,23 @@ def _dataset(path: Path) -> str:
     return name
 
 
-def run(args: argparse.Namespace) -> Dict[str, Any]:
-    from algos import se2
-    from algos.icp import Matcher
-    from algos.icp_reference import Reference
+@dataclass
+class _Chain:
+    """Per-match timings of the scan-to-scan chain, and the chained trajectory."""
+
+    times: List[float] = field(default_factory=list)  # s, reference build + match
+    build: List[float] = field(default_factory=list)  # s, reference build alone
+    its: List[int] = field(default_factory=list)
+    failed: int = 0
+    stamps: List[float] = field(default_factory=list)
+    poses: List[np.ndarray] = field(default_factory=list)
+
+
+def _load(args: argparse.Namespace) -> Tuple[Path, Any, Any, List[Any], List[np.ndarray]]:
+    """The log, the odometry settings, the ICP parameters, the laser records with poses and their points."""
     from algos.icp_table import scan_points
-    from algos.metrics import relation_metric
     from runtime import config as config_mod
     from drivers.formats.carmen import read_log
-    from runtime.commands.eval import load_relations
     from runtime.pipeline2d import icp_params
     from runtime.settings.sections import ScoutConfig
 
@@ -97,7 +105,6 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     iters = getattr(args, "iterations", None)
     if iters:
         prm = replace(prm, max_iterations=int(iters), full_search_iterations=min(prm.full_search_iterations, int(iters)))
-    matcher = Matcher(prm)
     log = read_log(log_path, flaser_step=s.carmen.flaser_step)
     recs = [r for r in log.lasers if r.laser_pose is not None]
     limit = int(getattr(args, "limit", 0) or 0)
@@ -109,13 +116,20 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     for r in recs:
         pts = scan_points(r.clean_ranges(s.carmen.max_range_tolerance), r.angles(), s.min_range, s.max_range)
         scans.append(pts)
-    times: List[float] = []
-    build: List[float] = []
-    its: List[int] = []
-    failed = 0
+    return log_path, s, prm, recs, scans
+
+
+def _match_chain(s: Any, prm: Any, recs: List[Any], scans: List[np.ndarray]) -> _Chain:
+    """Match every record against the previous one (guess: the odometry difference), timed."""
+    from algos import se2
+    from algos.icp import Matcher
+    from algos.icp_reference import Reference
+
+    matcher = Matcher(prm)
+    ch = _Chain()
     pose = np.zeros(3)
-    chain_t = [recs[0].timestamp]
-    chain_p = [pose.copy()]
+    ch.stamps.append(recs[0].timestamp)
+    ch.poses.append(pose.copy())
     clock = time.thread_time
     for k in range(1, len(recs)):
         prev, cur = recs[k - 1], recs[k]
@@ -127,28 +141,61 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         c1 = clock()
         res = matcher.match(ref, q, guess)
         c2 = clock()
-        times.append(c2 - c0)
-        build.append(c1 - c0)
-        its.append(res.iterations)
+        ch.times.append(c2 - c0)
+        ch.build.append(c1 - c0)
+        ch.its.append(res.iterations)
         if not res.ok:
-            failed += 1
+            ch.failed += 1
         pose = se2.compose(pose, res.pose)
-        chain_t.append(cur.timestamp)
-        chain_p.append(pose.copy())
-    t = np.array(times) * 1e3
+        ch.stamps.append(cur.timestamp)
+        ch.poses.append(pose.copy())
+    return ch
+
+
+def _relation_error(
+    args: argparse.Namespace, log_path: Path, name: str, ch: _Chain, ref_csm: Optional[Dict[str, float]]
+) -> Optional[Dict[str, Any]]:
+    """The chained trajectory scored against ``--relations`` (or ``<name>.relations`` next to the log)."""
+    from algos.metrics import relation_metric
+    from runtime.commands.eval import load_relations
+
+    rel_path: Optional[Path] = Path(args.relations) if getattr(args, "relations", None) else None
+    if rel_path is None:
+        cand = log_path.with_name(name + ".relations")
+        rel_path = cand if cand.is_file() else None
+    if rel_path is None or not rel_path.is_file():
+        return None
+    rel = load_relations(str(rel_path))
+    m = relation_metric(np.array(ch.stamps), np.array(ch.poses), rel)
+    out: Dict[str, Any] = {
+        "relations": str(rel_path),
+        "matched": m["matched"],
+        "trans_abs_m": round(float(m["trans_abs_m"]["mean"]), 4),
+        "rot_abs_deg": round(float(m["rot_abs_deg"]["mean"]), 3),
+    }
+    if ref_csm is not None:
+        out["csm"] = {"trans_m": ref_csm["trans_m"], "rot_deg": ref_csm["rot_deg"]}
+    return out
+
+
+def run(args: argparse.Namespace) -> Dict[str, Any]:
+    """Load (:func:`_load`), match the chain (:func:`_match_chain`), report against CSM and the relations."""
+    log_path, s, prm, recs, scans = _load(args)
+    ch = _match_chain(s, prm, recs, scans)
+    t = np.array(ch.times) * 1e3
     name = _dataset(log_path)
     ref_csm = CSM.get(name)
     beams = int(np.median([r.n for r in recs]))
     out: Dict[str, Any] = {
         "log": str(log_path),
         "beams": beams,
-        "matches": len(times),
-        "failed": failed,
+        "matches": len(ch.times),
+        "failed": ch.failed,
         "median_ms": round(float(np.median(t)), 4),
         "p90_ms": round(float(np.percentile(t, 90)), 4),
         "mean_ms": round(float(np.mean(t)), 4),
-        "reference_build_median_ms": round(float(np.median(build)) * 1e3, 4),
-        "median_iterations": float(np.median(its)),
+        "reference_build_median_ms": round(float(np.median(ch.build)) * 1e3, 4),
+        "median_iterations": float(np.median(ch.its)),
         "max_iterations": prm.max_iterations,
         "timing": "thread CPU time per match (reference build + match)",
         "params": {
@@ -169,21 +216,9 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         out["csm_source"] = source
         out["ratio_to_csm"] = round(out["median_ms"] / csm_ms, 2)
         out["within_2x_of_csm"] = bool(out["median_ms"] <= 2.0 * csm_ms)
-    rel_path: Optional[Path] = Path(args.relations) if getattr(args, "relations", None) else None
-    if rel_path is None:
-        cand = log_path.with_name(name + ".relations")
-        rel_path = cand if cand.is_file() else None
-    if rel_path is not None and rel_path.is_file():
-        rel = load_relations(str(rel_path))
-        m = relation_metric(np.array(chain_t), np.array(chain_p), rel)
-        out["chained_relation_error"] = {
-            "relations": str(rel_path),
-            "matched": m["matched"],
-            "trans_abs_m": round(float(m["trans_abs_m"]["mean"]), 4),
-            "rot_abs_deg": round(float(m["rot_abs_deg"]["mean"]), 3),
-        }
-        if ref_csm is not None:
-            out["chained_relation_error"]["csm"] = {"trans_m": ref_csm["trans_m"], "rot_deg": ref_csm["rot_deg"]}
+    rel = _relation_error(args, log_path, name, ch, ref_csm)
+    if rel is not None:
+        out["chained_relation_error"] = rel
     if not math.isfinite(out["median_ms"]):  # pragma: no cover
         raise RuntimeError("no timing")
     return out
