@@ -50,6 +50,74 @@ def _iter_input(path: str, stats: Dict[str, Any]) -> Any:
         yield ts * 1e-9, "", payload
 
 
+def _frame_obj(src: str, m: PointCloud, no_points: bool) -> Dict[str, Any]:
+    """One assembled frame (``--frames``) as a JSON object."""
+    o: Dict[str, Any] = {
+        "type": "frame",
+        "source": src,
+        "stamp": round(m.stamp, 9),
+        "points": int(m.xyz.shape[0]),
+        "span_s": round(float(m.time_offsets[-1]) if m.xyz.shape[0] else 0.0, 6),
+    }
+    if not no_points:
+        o["xyz_refl_tag"] = _points_json(m.xyz, m.reflectivity, m.tag)
+        o["time_offsets"] = [round(float(t), 7) for t in m.time_offsets.tolist()]
+    return o
+
+
+def _control_obj(src: str, recv: float, f: lc.ControlFrame) -> Dict[str, Any]:
+    """One control frame as a JSON object."""
+    return {
+        "type": "control",
+        "source": src,
+        "recv": recv,
+        "cmd_id": f.cmd_id,
+        "cmd": lc.CMD_NAMES.get(f.cmd_id, "unknown"),
+        "ack": f.is_ack,
+        "seq": f.seq,
+        "data": f.data.hex(),
+    }
+
+
+def _packet_obj(src: str, recv: float, p: Any, no_points: bool) -> Dict[str, Any]:
+    """One decoded data packet (:class:`~drivers.livox.PointPacket` or ImuPacket) as a JSON object."""
+    h = p.header
+    o: Dict[str, Any] = {
+        "type": "imu" if isinstance(p, codec.ImuPacket) else "points",
+        "source": src,
+        "recv": recv,
+        "data_type": h.data_type,
+        "udp_cnt": h.udp_cnt,
+        "timestamp_ns": h.timestamp,
+        "time_type": h.time_type,
+        "dot_num": h.dot_num,
+    }
+    if isinstance(p, codec.ImuPacket):
+        o["gyro"] = [round(v, 7) for v in p.gyro]
+        o["accel"] = [round(v, 6) for v in p.accel]
+    else:
+        o["time_interval_us"] = h.time_interval / 10.0
+        o["points_valid"] = int(p.xyz.shape[0])
+        o["points_zero"] = p.zero
+        if not no_points:
+            o["xyz_refl_tag"] = _points_json(p.xyz, p.reflectivity, p.tag)
+    return o
+
+
+def _summary(
+    n_out: int, controls: int, rejected: Dict[str, int], decoders: Dict[str, codec.LivoxDecoder], stats: Dict[str, Any]
+) -> Dict[str, Any]:
+    """The stderr summary: objects written, control frames, rejections, per-stream counters, input stats."""
+    summary: Dict[str, Any] = {"output_objects": n_out, "control_frames": controls, "rejected": rejected}
+    for ip, dec in decoders.items():
+        summary.setdefault("streams", {})[ip or "raw"] = {k: v for k, v in dec.counters().items() if v}
+    if "pcap" in stats:
+        summary["pcap"] = stats["pcap"].as_dict()
+    if "raw_skipped_bytes" in stats:
+        summary["raw_skipped_bytes"] = stats["raw_skipped_bytes"]
+    return summary
+
+
 def decode(args: argparse.Namespace) -> int:
     """``scout decode livox FILE``: JSON per packet (or per frame); a rejection summary on stderr."""
     stats: Dict[str, Any] = {}
@@ -65,19 +133,6 @@ def decode(args: argparse.Namespace) -> int:
         out.write(json.dumps(obj, allow_nan=False) + "\n")
         n_out += 1
 
-    def frame_obj(src: str, m: Any) -> Dict[str, Any]:
-        o: Dict[str, Any] = {
-            "type": "frame",
-            "source": src,
-            "stamp": round(m.stamp, 9),
-            "points": int(m.xyz.shape[0]),
-            "span_s": round(float(m.time_offsets[-1]) if m.xyz.shape[0] else 0.0, 6),
-        }
-        if not args.no_points:
-            o["xyz_refl_tag"] = _points_json(m.xyz, m.reflectivity, m.tag)
-            o["time_offsets"] = [round(float(t), 7) for t in m.time_offsets.tolist()]
-        return o
-
     try:
         for recv, src, payload in _iter_input(args.input, stats):
             ip = src.rsplit(":", 1)[0] if src else ""
@@ -92,18 +147,7 @@ def decode(args: argparse.Namespace) -> int:
                     continue
                 controls += 1
                 if not args.frames:
-                    emit(
-                        {
-                            "type": "control",
-                            "source": src,
-                            "recv": recv,
-                            "cmd_id": f.cmd_id,
-                            "cmd": lc.CMD_NAMES.get(f.cmd_id, "unknown"),
-                            "ack": f.is_ack,
-                            "seq": f.seq,
-                            "data": f.data.hex(),
-                        }
-                    )
+                    emit(_control_obj(src, recv, f))
                 continue
             if args.frames:
                 dec = decoders.get(ip)
@@ -111,52 +155,25 @@ def decode(args: argparse.Namespace) -> int:
                     dec = decoders[ip] = codec.LivoxDecoder(ip or "livox", frame_period=args.frame_period)
                 for m in dec.feed(payload, recv):
                     if isinstance(m, PointCloud):
-                        emit(frame_obj(src, m))
+                        emit(_frame_obj(src, m, args.no_points))
                 continue
             try:
                 p = codec.decode_packet(payload)
             except codec.PacketError as e:
                 rejected[e.reason] = rejected.get(e.reason, 0) + 1
                 continue
-            h = p.header
-            o: Dict[str, Any] = {
-                "type": "imu" if isinstance(p, codec.ImuPacket) else "points",
-                "source": src,
-                "recv": recv,
-                "data_type": h.data_type,
-                "udp_cnt": h.udp_cnt,
-                "timestamp_ns": h.timestamp,
-                "time_type": h.time_type,
-                "dot_num": h.dot_num,
-            }
-            if isinstance(p, codec.ImuPacket):
-                o["gyro"] = [round(v, 7) for v in p.gyro]
-                o["accel"] = [round(v, 6) for v in p.accel]
-            else:
-                o["time_interval_us"] = h.time_interval / 10.0
-                o["points_valid"] = int(p.xyz.shape[0])
-                o["points_zero"] = p.zero
-                if not args.no_points:
-                    o["xyz_refl_tag"] = _points_json(p.xyz, p.reflectivity, p.tag)
-            emit(o)
+            emit(_packet_obj(src, recv, p, args.no_points))
         for ip, dec in decoders.items():
             for m in dec.flush():
                 if isinstance(m, PointCloud):
-                    emit(frame_obj(ip, m))
+                    emit(_frame_obj(ip, m, args.no_points))
     except OSError as e:
         print(f"scout decode livox: {e}", file=sys.stderr)
         return 1
     except pcap.PcapError as e:  # a damaged capture: a clean message, not a traceback
         print(f"scout decode livox: {args.input}: {e}", file=sys.stderr)
         return 1
-    summary: Dict[str, Any] = {"output_objects": n_out, "control_frames": controls, "rejected": rejected}
-    for ip, dec in decoders.items():
-        summary.setdefault("streams", {})[ip or "raw"] = {k: v for k, v in dec.counters().items() if v}
-    if "pcap" in stats:
-        summary["pcap"] = stats["pcap"].as_dict()
-    if "raw_skipped_bytes" in stats:
-        summary["raw_skipped_bytes"] = stats["raw_skipped_bytes"]
-    print("livox: " + json.dumps(summary), file=sys.stderr)
+    print("livox: " + json.dumps(_summary(n_out, controls, rejected, decoders, stats)), file=sys.stderr)
     return 0
 
 
