@@ -21,7 +21,8 @@ import json
 import os
 import signal
 import sys
-from typing import Any, Dict, List, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from runtime.aio import wait_for
 
@@ -41,7 +42,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-async def _main(args: argparse.Namespace) -> Dict[str, Any]:
+@dataclass
+class _Twins:
+    """What the started twins leave behind: where they are, how to stop them, their counters."""
+
+    endpoints: Dict[str, Any] = field(default_factory=lambda: {"pid": os.getpid()})
+    stoppers: List[Any] = field(default_factory=list)
+    tasks: List[asyncio.Task] = field(default_factory=list)
+    stats: Dict[str, Any] = field(default_factory=dict)
+
+
+def _scenario(args: argparse.Namespace) -> Tuple[Any, Optional[Any]]:
+    """The one simulated scenario every twin shares, and the pop-up panel when ``--popup`` asks for it."""
     from runtime.bench._common import PopupWorld, rover_sim_settings
     from runtime.settings.sim import SimSettings
     from runtime.sim.scenario import build_scenario
@@ -57,19 +69,20 @@ async def _main(args: argparse.Namespace) -> Dict[str, Any]:
         period, on = (float(x) for x in args.popup.split(","))
         popup = PopupWorld(sc.world, lambda: sc.pose_at(sc.now()), period=period, on=on, t0=sc.t0)
         sc.world = popup
-    endpoints: Dict[str, Any] = {"pid": os.getpid()}
-    stoppers: List[Any] = []
-    tasks: List[asyncio.Task] = []
-    stats: Dict[str, Any] = {}
+    return sc, popup
+
+
+def _start_serial(args: argparse.Namespace, sc: Any, tw: _Twins) -> None:
+    """The pty twins: Arduino firmware, WT61C."""
     if args.arduino:
         from runtime.emulators.arduino import ArduinoEmulator, Firmware
 
         ard = ArduinoEmulator(os.path.join(args.dir, "arduino"), Firmware(boot_delay=0.5))
         ard.start()
-        endpoints["arduino"] = ard.path
-        stoppers.append(ard.stop)
-        stats["arduino"] = lambda: {"lines": len(ard.firmware.received), "watchdog_stops": ard.firmware.watchdog_stops,
-                                    "motor": [ard.firmware.action, ard.firmware.speed]}
+        tw.endpoints["arduino"] = ard.path
+        tw.stoppers.append(ard.stop)
+        tw.stats["arduino"] = lambda: {"lines": len(ard.firmware.received), "watchdog_stops": ard.firmware.watchdog_stops,
+                                       "motor": [ard.firmware.action, ard.firmware.speed]}
     if args.wt61c:
         from runtime.emulators.pty import PtyPort
         from runtime.emulators.wt61c import Wt61cEmulator
@@ -79,9 +92,13 @@ async def _main(args: argparse.Namespace) -> Dict[str, Any]:
             motion_time=lambda t: (t - sc.t0) * sc.speed, gyro_scale=sc.speed, seed=args.seed,
         )
         imu.port.open()
-        endpoints["wt61c"] = imu.port.path
-        tasks.append(asyncio.ensure_future(imu.run()))
-        stats["wt61c"] = imu.stats
+        tw.endpoints["wt61c"] = imu.port.path
+        tw.tasks.append(asyncio.ensure_future(imu.run()))
+        tw.stats["wt61c"] = imu.stats
+
+
+async def _start_udp(args: argparse.Namespace, sc: Any, tw: _Twins) -> None:
+    """The loopback-socket twins: Lakibeam1, Mid-360."""
     if args.lakibeam:
         from runtime.emulators.lakibeam import LakibeamEmulator
 
@@ -91,13 +108,13 @@ async def _main(args: argparse.Namespace) -> Dict[str, Any]:
             time_source=sc, seed=args.seed, keep_truth=0, timestamp_start=2**32 - 30_000_000,
         )
         await lid.start()
-        endpoints["lakibeam"] = {"ip": ip, "dest_port": int(port)}
-        stats["lakibeam"] = lid.stats
+        tw.endpoints["lakibeam"] = {"ip": ip, "dest_port": int(port)}
+        tw.stats["lakibeam"] = lid.stats
 
         async def _stop_lidar() -> None:
             await lid.stop()
 
-        stoppers.append(_stop_lidar)
+        tw.stoppers.append(_stop_lidar)
     if args.livox:
         from runtime.emulators.livox.emulator import LivoxEmulator
         from runtime.emulators.livox.state import EmulatorOptions
@@ -110,22 +127,31 @@ async def _main(args: argparse.Namespace) -> Dict[str, Any]:
         )
         mid = LivoxEmulator(opt, sc, world=sc.world, clock=sc.now)
         await mid.start()
-        endpoints["livox"] = {"ip": args.livox}
-        stats["livox"] = mid.stats
-        stoppers.append(mid.stop)
-    print(json.dumps(endpoints), flush=True)
+        tw.endpoints["livox"] = {"ip": args.livox}
+        tw.stats["livox"] = mid.stats
+        tw.stoppers.append(mid.stop)
+
+
+async def _main(args: argparse.Namespace) -> Dict[str, Any]:
+    """Start the twins asked for (:func:`_start_serial`, :func:`_start_udp`), print where they are,
+    run until SIGTERM/SIGINT, stop them and return their counters."""
+    sc, popup = _scenario(args)
+    tw = _Twins()
+    _start_serial(args, sc, tw)
+    await _start_udp(args, sc, tw)
+    print(json.dumps(tw.endpoints), flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     await stop.wait()
-    out = {k: fn() for k, fn in stats.items()}
+    out = {k: fn() for k, fn in tw.stats.items()}
     if popup is not None:
         out["popup_appearances"] = popup.appearances
-    for t in tasks:
+    for t in tw.tasks:
         t.cancel()
-    await asyncio.gather(*tasks, return_exceptions=True)
-    for s in reversed(stoppers):
+    await asyncio.gather(*tw.tasks, return_exceptions=True)
+    for s in reversed(tw.stoppers):
         r = s()
         if asyncio.iscoroutine(r):
             await r
