@@ -115,6 +115,46 @@ class SaveResult:
     counts: Dict[str, int]
 
 
+def _session_info(
+    meta: Optional[Mapping[str, Any]],
+    grid: OccupancyGrid,
+    raster: MapRaster,
+    traj: np.ndarray,
+    occupied_thresh: float,
+    free_thresh: float,
+    timings: Dict[str, float],
+) -> Dict[str, Any]:
+    """session.json's content: ``meta`` as is, plus the ``map``, ``trajectory`` and ``save`` sections
+    (``timings`` as far as the save has got)."""
+    h, w = raster.pgm.shape
+    info = dict(meta or {})
+    info["map"] = {
+        "width": w,
+        "height": h,
+        "resolution": raster.resolution,
+        "origin": [raster.origin[0], raster.origin[1], 0.0],
+        "size_m": [w * raster.resolution, h * raster.resolution],
+        "cells": raster.counts,
+        "occupied_thresh": occupied_thresh,
+        "free_thresh": free_thresh,
+        "grid_memory_bytes": grid.memory_bytes(),
+        "grid": {
+            "scans": grid.stats.scans,
+            "empty_scans": grid.stats.empty,
+            "rejected_extent": grid.stats.rejected_extent,
+            "rays": grid.stats.rays,
+            "hits": grid.stats.hits,
+            "window_recentres": grid.recentres,
+        },
+    }
+    info["trajectory"] = {"poses": int(traj.shape[0])}
+    info["save"] = {
+        "saved_at": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "timings_s": {k: round(v, 6) for k, v in timings.items()},
+    }
+    return info
+
+
 def save_session(
     folder: Union[str, os.PathLike],
     grid: OccupancyGrid,
@@ -162,31 +202,7 @@ def save_session(
     t3 = time.perf_counter()
     timings["png_s"] = t3 - t2
     files[TRAJECTORY] = encode_tum(traj)
-    info = dict(meta or {})
-    info["map"] = {
-        "width": w,
-        "height": h,
-        "resolution": raster.resolution,
-        "origin": [raster.origin[0], raster.origin[1], 0.0],
-        "size_m": [w * raster.resolution, h * raster.resolution],
-        "cells": raster.counts,
-        "occupied_thresh": occupied_thresh,
-        "free_thresh": free_thresh,
-        "grid_memory_bytes": grid.memory_bytes(),
-        "grid": {
-            "scans": grid.stats.scans,
-            "empty_scans": grid.stats.empty,
-            "rejected_extent": grid.stats.rejected_extent,
-            "rays": grid.stats.rays,
-            "hits": grid.stats.hits,
-            "window_recentres": grid.recentres,
-        },
-    }
-    info["trajectory"] = {"poses": int(traj.shape[0])}
-    info["save"] = {
-        "saved_at": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "timings_s": {k: round(v, 6) for k, v in timings.items()},
-    }
+    info = _session_info(meta, grid, raster, traj, occupied_thresh, free_thresh, timings)
     files[SESSION_JSON] = (json.dumps(_jsonable(info), indent=2, allow_nan=False) + "\n").encode()
     t4 = time.perf_counter()
     commit_files(d, files)
