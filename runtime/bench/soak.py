@@ -49,7 +49,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 from runtime.bench._common import LagProbe, check, machine, proc_memory, summary_ms
 from runtime.commands.common import nonneg_float, nonneg_int, positive_float
@@ -154,7 +154,46 @@ def compare(windows: List[Dict[str, Any]]) -> Dict[str, Any]:
     return out
 
 
+def _window(
+    r: Any, t_start: float, window: float, rss_now: float, rss_max: float, drops0: Dict[str, int], fs0: Optional[int]
+) -> Tuple[Dict[str, Any], Dict[str, int], Optional[int]]:
+    """One window's figures (events and their latencies, loop stalls, memory, queues, drops since
+    ``drops0``, fail-safe stops since ``fs0``), and the drop and fail-safe counts it ends with."""
+    ev = r.take_events()
+    lags = r.lag.take()
+    drops1 = r.drop_counters()
+    fs1 = _failsafe(r)
+    lat = summary_ms([e.latency for e in ev if e.immediate])
+    stall = summary_ms(LagProbe.lags(lags))
+    own = summary_ms(LagProbe.own_lags(lags))
+    delta = {n: v - drops0.get(n, 0) for n, v in drops1.items() if v - drops0.get(n, 0)}
+    depths = {f"{t}->{s.name}": s.depth for t, tp in r.app.bus.topics().items() for s in tp.subscribers}
+    row: Dict[str, Any] = {
+        "t_end_s": round(time.monotonic() - t_start, 1),
+        "events": lat["n"],
+        "latencies_s": [e.latency for e in ev if e.immediate],
+        "latency_p50_ms": lat["p50"],
+        "latency_p99_ms": lat["p99"],
+        "latency_max_ms": lat["max"],
+        "stall_p99_ms": stall["p99"],
+        "stall_own_p99_ms": own["p99"],
+        "stall_max_ms": stall["max"],
+        "cpu_wait_share": round(sum(s[2] for s in lags) / window, 3),
+        "rss_mb": round(rss_now, 1),
+        "rss_max_mb": round(rss_max, 1),
+        "max_queued": r.take_queues(),
+        "depths": depths,
+        "drops": delta,
+        "drops_total": sum(delta.values()),
+        "failsafe_stops": None if fs0 is None or fs1 is None else fs1 - fs0,
+        "rates_hz": {n: round(c.health.rate.rate(), 1) for n, c in r.app.devices.items()},
+    }
+    return row, drops1, fs1
+
+
 async def soak(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
+    """The rover rig at speed 1 for ``--seconds``, a row per ``--window`` (:func:`_window`), the first
+    windows compared with the last."""
     from runtime.bench.latency import RoverRig
 
     rig = RoverRig(
@@ -189,36 +228,8 @@ async def soak(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
                 rss_max = max(rss_max, proc_memory().get("rss_mb", 0.0))
             rss_now = proc_memory().get("rss_mb", math.nan)
             rss_max = max(rss_max, rss_now)
-            ev = r.take_events()
-            lags = r.lag.take()
-            drops1 = r.drop_counters()
-            fs1 = _failsafe(r)
-            lat = summary_ms([e.latency for e in ev if e.immediate])
-            stall = summary_ms(LagProbe.lags(lags))
-            own = summary_ms(LagProbe.own_lags(lags))
-            delta = {n: v - drops0.get(n, 0) for n, v in drops1.items() if v - drops0.get(n, 0)}
-            depths = {f"{t}->{s.name}": s.depth for t, tp in r.app.bus.topics().items() for s in tp.subscribers}
-            windows.append({
-                "t_end_s": round(time.monotonic() - t_start, 1),
-                "events": lat["n"],
-                "latencies_s": [e.latency for e in ev if e.immediate],
-                "latency_p50_ms": lat["p50"],
-                "latency_p99_ms": lat["p99"],
-                "latency_max_ms": lat["max"],
-                "stall_p99_ms": stall["p99"],
-                "stall_own_p99_ms": own["p99"],
-                "stall_max_ms": stall["max"],
-                "cpu_wait_share": round(sum(s[2] for s in lags) / window, 3),
-                "rss_mb": round(rss_now, 1),
-                "rss_max_mb": round(rss_max, 1),
-                "max_queued": r.take_queues(),
-                "depths": depths,
-                "drops": delta,
-                "drops_total": sum(delta.values()),
-                "failsafe_stops": None if fs0 is None or fs1 is None else fs1 - fs0,
-                "rates_hz": {n: round(c.health.rate.rate(), 1) for n, c in r.app.devices.items()},
-            })
-            drops0, fs0 = drops1, fs1
+            row, drops0, fs0 = _window(r, t_start, window, rss_now, rss_max, drops0, fs0)
+            windows.append(row)
 
     rc = await rig.run(body)
     if rig.problems:
