@@ -191,6 +191,35 @@ def _iter_pcap(f: BinaryIO, magic: bytes, st: PcapStats) -> Iterator[Tuple[float
         yield sec + frac * scale, link, data
 
 
+def _read_shb(f: BinaryIO, head: bytes, st: PcapStats) -> Optional[str]:
+    """The rest of a Section Header Block after its first 8 bytes ``head``: the section's byte order
+    (``"<"`` or ``">"``), or None when the file ends or is damaged there (``st`` says which).
+    Raises :class:`PcapError` for a pcapng major version other than 1."""
+    bom = f.read(4)
+    if len(bom) != 4:
+        st.truncated_file = True
+        return None
+    if struct.unpack("<I", bom)[0] == PCAPNG_BOM:
+        endian = "<"
+    elif struct.unpack(">I", bom)[0] == PCAPNG_BOM:
+        endian = ">"
+    else:
+        st.corrupt = "section header with a bad byte-order magic"
+        return None
+    (blen,) = struct.unpack(endian + "I", head[4:])
+    if blen < 28 or blen % 4:
+        st.corrupt = f"section header length {blen}"
+        return None
+    body = f.read(blen - 12)
+    if len(body) != blen - 12:
+        st.truncated_file = True
+        return None
+    major = struct.unpack_from(endian + "H", body, 0)[0]
+    if major != 1:
+        raise PcapError(f"pcapng major version {major} is not supported")
+    return endian
+
+
 def _iter_pcapng(f: BinaryIO, first: bytes, st: PcapStats) -> Iterator[Tuple[float, int, bytes]]:
     endian = "<"
     # per-interface (link type, ts units per second as float, ts offset in s, snaplen)
@@ -207,28 +236,10 @@ def _iter_pcapng(f: BinaryIO, first: bytes, st: PcapStats) -> Iterator[Tuple[flo
             return
         (btype_le,) = struct.unpack("<I", head[:4])
         if btype_le == PCAPNG_SHB:
-            bom = f.read(4)
-            if len(bom) != 4:
-                st.truncated_file = True
+            section = _read_shb(f, head, st)
+            if section is None:
                 return
-            if struct.unpack("<I", bom)[0] == PCAPNG_BOM:
-                endian = "<"
-            elif struct.unpack(">I", bom)[0] == PCAPNG_BOM:
-                endian = ">"
-            else:
-                st.corrupt = "section header with a bad byte-order magic"
-                return
-            (blen,) = struct.unpack(endian + "I", head[4:])
-            if blen < 28 or blen % 4:
-                st.corrupt = f"section header length {blen}"
-                return
-            body = f.read(blen - 12)
-            if len(body) != blen - 12:
-                st.truncated_file = True
-                return
-            major = struct.unpack_from(endian + "H", body, 0)[0]
-            if major != 1:
-                raise PcapError(f"pcapng major version {major} is not supported")
+            endian = section
             ifaces = []
             continue
         btype, blen = struct.unpack(endian + "II", head)
