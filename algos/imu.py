@@ -333,7 +333,41 @@ class ImuEstimator:
         return rpy_from_quat(self.q)
 
     # -- per sample --
+    def _attitude(self, ax: float, ay: float, az: float, wx: float, wy: float, wz: float, dt: float) -> None:
+        """Attitude (Mahony, proportional term only: the bias is handled in :meth:`update`): the first
+        sample with gravity in it sets roll and pitch, later ones integrate the corrected rate, pulled
+        toward the measured gravity direction while the specific force is close to 1 g."""
+        p = self.p
+        an = math.sqrt(ax * ax + ay * ay + az * az)
+        if not self.initialised:
+            if an > 1e-6:
+                roll = math.atan2(ay, az)
+                pitch = math.atan2(-ax, math.sqrt(ay * ay + az * az))
+                self.q = quat_from_rpy(roll, pitch, 0.0)
+                self.initialised = True
+        else:
+            q0, q1, q2, q3 = self.q
+            vx = 2.0 * (q1 * q3 - q0 * q2)
+            vy = 2.0 * (q0 * q1 + q2 * q3)
+            vz = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+            cx = wx
+            cy = wy
+            cz = wz
+            if p.kp > 0 and an > 1e-6 and abs(an - p.gravity) < p.accel_gate:
+                inv = 1.0 / an
+                mx, my, mz = ax * inv, ay * inv, az * inv
+                ex = my * vz - mz * vy
+                ey = mz * vx - mx * vz
+                ez = mx * vy - my * vx
+                cx += p.kp * ex
+                cy += p.kp * ey
+                cz += p.kp * ez
+            if dt > 0:
+                self.q = quat_normalize(quat_mul(self.q, quat_exp(cx, cy, cz, dt)))
+
     def update(self, t: float, accel: Sequence[float], gyro: Sequence[float]) -> ImuEstimate:
+        """One sample (body frame, time-ordered): stillness and gyro bias, then the attitude
+        (:meth:`_attitude`)."""
         p = self.p
         ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
         gx, gy, gz = float(gyro[0]), float(gyro[1]), float(gyro[2])
@@ -384,33 +418,7 @@ class ImuEstimator:
         else:
             wx, wy, wz = gx - b[0], gy - b[1], gz - b[2]
 
-        # -- attitude (Mahony, proportional term only: the bias is handled above) --
-        an = math.sqrt(ax * ax + ay * ay + az * az)
-        if not self.initialised:
-            if an > 1e-6:
-                roll = math.atan2(ay, az)
-                pitch = math.atan2(-ax, math.sqrt(ay * ay + az * az))
-                self.q = quat_from_rpy(roll, pitch, 0.0)
-                self.initialised = True
-        else:
-            q0, q1, q2, q3 = self.q
-            vx = 2.0 * (q1 * q3 - q0 * q2)
-            vy = 2.0 * (q0 * q1 + q2 * q3)
-            vz = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
-            cx = wx
-            cy = wy
-            cz = wz
-            if p.kp > 0 and an > 1e-6 and abs(an - p.gravity) < p.accel_gate:
-                inv = 1.0 / an
-                mx, my, mz = ax * inv, ay * inv, az * inv
-                ex = my * vz - mz * vy
-                ey = mz * vx - mx * vz
-                ez = mx * vy - my * vx
-                cx += p.kp * ex
-                cy += p.kp * ey
-                cz += p.kp * ez
-            if dt > 0:
-                self.q = quat_normalize(quat_mul(self.q, quat_exp(cx, cy, cz, dt)))
+        self._attitude(ax, ay, az, wx, wy, wz, dt)
         q0, q1, q2, q3 = self.q
         up = (2.0 * (q1 * q3 - q0 * q2), 2.0 * (q0 * q1 + q2 * q3), q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3)
         return ImuEstimate(t, (wx, wy, wz), still, self.bias, self.q, up)
