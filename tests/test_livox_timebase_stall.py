@@ -1,6 +1,6 @@
 """A host stall across a Mid-360 time-base change (PTP lock) must not bunch or step the IMU stamps.
 
-What went wrong before drivers/livox.py seeded the new time base's mapping (``_carry_over``): each
+What went wrong before drivers/livox/decoder.py seeded the new time base's mapping (``_carry_over``): each
 time base has its own minimum-delay clock mapping, and the new one learnt its offset from its first
 packets; when the host's loop was held while the sensor switched, those all arrived late in one burst,
 so the new base's IMU samples were stamped at their (bunched) receive times, up to the stall late,

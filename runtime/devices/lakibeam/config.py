@@ -28,7 +28,7 @@ class MountingConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
 
 class AzimuthConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """``[devices.<name>.azimuth]``: the device's azimuth convention (unverified on hardware; see
-    drivers/lakibeam.py). Defaults follow Richbeam's ROS scan node: azimuth 0 points backwards
+    drivers/lakibeam/). Defaults follow Richbeam's ROS scan node: azimuth 0 points backwards
     (-pi in the sensor frame) and azimuth grows counter-clockwise."""
 
     zero: Annotated[float, doc("sensor-frame angle of device azimuth 0", "rad", ge=-2 * math.pi, le=2 * math.pi)] = -math.pi
