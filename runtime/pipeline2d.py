@@ -164,8 +164,16 @@ class Pipeline2D:
         self.timings: Dict[str, Window] = {k: Window(4096) for k in self.STAGES}
         self.totals: Dict[str, float] = {k: 0.0 for k in self.STAGES}
         self.counters: Dict[str, int] = {"scans": 0, "out_of_order": 0, "empty": 0, "deskew_imu": 0, "deskew_cv": 0}
+        #: the largest step back in time seen (s; 0 while the stamps only grew)
+        self.max_reversal_s = 0.0
         self.last: Optional[PoseEstimate] = None
         self._last_stamp: Optional[float] = None
+        #: motion clock (see :meth:`_motion_time`): newest stamp seen, the previous scan's motion time, and
+        #: recent forward intervals (the nominal scan period a reversed scan is given)
+        self._high: Optional[float] = None
+        self._t_prev: Optional[float] = None
+        self._periods: Deque[float] = deque(maxlen=15)
+        self._prev_t_real: Optional[float] = None
         self._desk_src: Optional[Tuple[LaserScan, np.ndarray, str]] = None
         self._desk: Optional[LaserScan] = None
         self._reg: Optional[RegisteredScan] = None
@@ -184,9 +192,39 @@ class Pipeline2D:
         self.totals[stage] += dt
         return t1
 
+    def _motion_time(self, stamp: float) -> float:
+        """The scan's time on the motion clock: its stamp while stamps grow; else (a reversal,
+        counted in ``out_of_order``) the previous time plus the nominal scan period.
+
+        Why not drop such a scan (as before issue 16): a log with hundreds of reversals lost 12 %
+        of its scans, and every relation that referenced them. File order is the order the robot
+        lived, so scans are processed in it; but the motion model (twist, constant-velocity guess)
+        needs intervals that are positive and about one period. The clock advances by ``stamp -
+        newest stamp so far`` when the stamp is new, else by the median recent period: one scan
+        stamped out of place then costs one period, and a clock that jumped back continues at
+        one period per scan until its stamps pass the newest one again. While stamps only grow
+        the motion clock is the stamp itself (bit-identical to the previous behaviour)."""
+        hi = self._high
+        if hi is None:
+            self._high = stamp
+            return stamp
+        if stamp > hi:
+            self._periods.append(stamp - hi)
+            self._high = stamp
+            if self._t_prev == self._last_stamp:
+                return stamp  # no reversal so far (or caught up): the stamp itself
+            assert self._t_prev is not None
+            return self._t_prev + (stamp - hi)
+        self.counters["out_of_order"] += 1
+        self.max_reversal_s = max(self.max_reversal_s, hi - stamp)
+        period = float(np.median(self._periods)) if self._periods else 0.1
+        assert self._t_prev is not None
+        return self._t_prev + period
+
     def process(self, scan: LaserScan, odom_pose: Optional[Sequence[float]] = None) -> Optional[PoseEstimate]:
         """One scan (in base_link); ``odom_pose`` is the wheel odometry pose at the scan's stamp when
-        the input has one. Returns None for a scan older than the previous one (dropped, counted).
+        the input has one. Every scan gets an estimate, stamped with its own stamp, in the order it
+        arrives, also when its stamp is not after the previous one (see :meth:`_motion_time`).
 
         Reference time: a scan whose beams carry time offsets is deskewed to, and matched at, the
         middle of its beam times, not its stamp (the first beam). Why: deskew's translation comes
@@ -199,33 +237,34 @@ class Pipeline2D:
         match does not turn into a pose change. The estimate is then moved back to the stamp with
         the motion over that half scan (gyro yaw when it covers it, else the twist), and the
         published deskewed points are expressed at the stamp too, so pose and points still agree."""
-        if self._last_stamp is not None and scan.stamp <= self._last_stamp:
-            self.counters["out_of_order"] += 1
-            return None
         t0 = time.perf_counter()
+        t_clock = self._motion_time(scan.stamp)
         s = self.settings
         pts = scan_to_points(scan, s.min_range, s.max_range)
         t0 = self._time("prepare", t0)
         mid = self._mid_offset(scan, pts.shape[0])
         pts, how = self._deskew(scan, pts, mid)
         t0 = self._time("deskew", t0)
-        t_match = scan.stamp + mid
+        t_real = scan.stamp + mid
+        t_match = t_clock + mid
         prior = s.prior
         use_odom = odom_pose if prior in ("auto", "odometry") else None
-        rot = self._imu_rotation(t_match) if prior in ("auto", "imu") and use_odom is None else None
+        rot = self._imu_rotation(t_real) if prior in ("auto", "imu") and use_odom is None else None
         if not np.any(np.isfinite(pts[:, 0])):
             self.counters["empty"] += 1
         est = self.odometry.update(t_match, pts, odom_pose=use_odom, prior_rotation=rot)
         self._remember(t_match, est.pose)
         back = None
         if mid != 0.0:
-            back = self._half_motion(scan.stamp, t_match, est.twist)
+            back = self._half_motion(scan.stamp, t_real, est.twist)
             est.pose = se2.compose(est.pose, se2.inverse(back))
             pts = se2.transform_points(back, pts)
         est.stamp = scan.stamp
         t0 = self._time("match", t0)
         self.counters["scans"] += 1
         self._last_stamp = scan.stamp
+        self._prev_t_real = t_real
+        self._t_prev = t_clock
         pe = self._estimate(est, how)
         self.last = pe
         self._desk_src = (scan, pts, how)
@@ -342,7 +381,7 @@ class Pipeline2D:
 
     def _imu_rotation(self, stamp: float) -> Optional[float]:
         """Yaw change since the previous scan from the gyro, when its samples cover the interval."""
-        prev = self.odometry.stamp
+        prev = self._prev_t_real  # the gyro's clock is the stamps' (not the motion clock)
         if prev is None or len(self.gyro) < 2:
             return None
         t, w = self.gyro.arrays()
@@ -397,6 +436,7 @@ class Pipeline2D:
         last = self.last
         return {
             "counters": dict(self.counters),
+            "max_reversal_s": round(self.max_reversal_s, 6),
             "odometry": dict(od.counters),
             "fail_reasons": dict(od.fail_reasons),
             "keyframes_in_map": len(od.keyframes),

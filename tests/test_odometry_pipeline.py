@@ -140,7 +140,7 @@ def test_registered_message_layout() -> None:
     msg = Pipeline2D.registered_message(pe, scan)
     assert msg.pose == (1.0, 2.0, 0.5) and msg.frame_id == "odom" and msg.scan is scan
     assert msg.covariance.tolist() == pe.covariance.tolist()
-    assert pipe.process(scan) is None and pipe.counters["out_of_order"] == 1  # same stamp again
+    assert pipe.process(scan) is not None and pipe.counters["out_of_order"] == 1  # same stamp again: a pose, counted
 
 
 def test_hooks_see_every_pose() -> None:

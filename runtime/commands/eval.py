@@ -6,7 +6,9 @@
   two stamps are found in the trajectory (nearest pose within ``--tolerance``), and the counts.
 * ``--ground-truth FILE`` (TUM): ATE after SE(2) alignment, and RPE over ``--delta`` seconds.
 
-TRAJECTORY is a TUM file (``timestamp x y z qx qy qz qw``; only x, y and the yaw are used). Exit
+TRAJECTORY is a TUM file (``timestamp x y z qx qy qz qw``; only x, y and the yaw are used). Its
+lines need not be time-sorted (``scout replay`` writes a log's scans in file order, reversed stamps
+included); a stamp that occurs twice is associated with one of its poses. Exit
 status 1 when a file cannot be read or no relation / pose could be associated.
 """
 

@@ -11,7 +11,10 @@ Without ``--config`` the built-in defaults are used (not the service's /etc/scou
 defaults are the tuned ones, so ``scout replay LOG --out DIR`` reproduces the published numbers.
 
 Each run writes a folder ``DIR/<input name>-<local time>/`` with ``trajectory.tum`` (one pose per
-laser record, stamped with its ipc_timestamp, 6 decimals) and ``session.json`` (input, config
+laser record, stamped with its ipc_timestamp, 6 decimals, in file order: a log whose stamps step back
+gives a TUM file that is not time-sorted, on purpose, since sorting would put a pose next to
+neighbours it was not estimated from; ``scout eval`` associates by nearest stamp and does not need
+the order) and ``session.json`` (input, config
 snapshot, versions, counters, per-stage timings, speed). Both are written atomically.
 """
 
