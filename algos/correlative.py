@@ -64,6 +64,8 @@ class ScoreGrid:
             g[ij[:, 0], ij[:, 1]] = 1.0
             soft = maximum_filter(g, size=3) * 0.5
             g = np.maximum(g, soft)
+        g[0, :] = g[-1, :] = 0.0
+        g[:, 0] = g[:, -1] = 0.0
         self.fine = g
         self.block = 1 << int(level)
         # coarse[i, j] = max of fine[i:i+b, j:j+b]: the bound of every translation in the block
@@ -81,11 +83,10 @@ class ScoreGrid:
 
 
 def _lookup(grid: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """Grid values at (i, j) with 0 outside; i/j can be (K, N) arrays."""
-    ok = (i >= 0) & (i < grid.shape[0]) & (j >= 0) & (j < grid.shape[1])
-    out = np.zeros(i.shape, dtype=np.float32)
-    out[ok] = grid[i[ok], j[ok]]
-    return out
+    """Grid values at (i, j) with 0 outside; i/j can be (K, N) arrays. The grid's border row and
+    column are 0 (the margin), so clipping an index onto the border reads 0."""
+    h, w = grid.shape
+    return grid.ravel()[np.clip(i, 0, h - 1) * w + np.clip(j, 0, w - 1)]
 
 
 def match(
@@ -125,13 +126,12 @@ def match(
         for m in range(sc.shape[0]):
             cands.append((float(sc[m]), len(rots) - 1, int(di.reshape(-1)[m]), int(dj.reshape(-1)[m])))
     cands.sort(key=lambda t: -t[0])
-    fine = np.arange(b)
+    fi, fj = (a.reshape(-1) for a in np.meshgrid(np.arange(b), np.arange(b), indexing="ij"))
     for bound, r, i0, j0 in cands:
         if bound <= best_score:
             break  # every remaining block is bounded below the best full-resolution score
         th, ci, cj = rots[r]
-        di, dj = np.meshgrid(i0 + fine, j0 + fine, indexing="ij")
-        di, dj = di.reshape(-1), dj.reshape(-1)
+        di, dj = i0 + fi, j0 + fj
         keep = (np.abs(di) <= n_xy) & (np.abs(dj) <= n_xy)
         di, dj = di[keep], dj[keep]
         sc = _lookup(grid.fine, ci[None, :] + di[:, None], cj[None, :] + dj[:, None]).mean(axis=1)

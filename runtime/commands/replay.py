@@ -288,6 +288,11 @@ def main(args: argparse.Namespace) -> int:
         from runtime.tasks.mapping.builder import OfflineMapper
 
         mapper = OfflineMapper(cfg.mapping)
+    backend = None
+    if cfg.slam.enabled:
+        from runtime.tasks.slam import SlamBackend
+
+        backend = SlamBackend(cfg.slam, cfg.odometry)
     map_time = [0.0]
 
     def map_hook(reg: Any) -> None:
@@ -295,9 +300,12 @@ def main(args: argparse.Namespace) -> int:
         mapper.add(reg)  # type: ignore[union-attr]
         map_time[0] += time.perf_counter() - t
 
+    hooks: List[Callable[..., None]] = [map_hook] if mapper is not None else []
+    if backend is not None:
+        hooks.append(backend.add)
     try:
         res = replay(source, cfg, realtime=args.realtime, progress=Progress.for_stream(args.progress, "scout replay"),
-                     hooks=[map_hook] if mapper is not None else None)
+                     hooks=hooks)
     except (OSError, EOFError) as e:  # unreadable / truncated compressed stream
         print(f"scout replay: {path}: read error: {e}", file=sys.stderr)
         return 1
@@ -307,14 +315,15 @@ def main(args: argparse.Namespace) -> int:
         return 1
     info = source.info() if hasattr(source, "info") else {}
     frame = cfg.odometry.carmen.trajectory_frame
-    out_poses = P
     off = getattr(source, "laser_offset", None)
-    if frame == "laser" and off is not None:
-        out_poses = se2.compose(P, np.broadcast_to(np.asarray(off, dtype=np.float64), P.shape))
+    slam_info = _finish_slam(backend, mapper, cfg) if backend is not None else None
+    odo_traj = np.column_stack([st, _in_frame(P, frame, off)])
+    traj = odo_traj if backend is None else np.column_stack([st, _in_frame(backend.trajectory(), frame, off)])
     t_write = time.perf_counter()
     try:
         folder = run_folder(Path(args.out), _input_name(path))
-        traj = np.column_stack([st, out_poses])
+        if backend is not None:
+            atomic.atomic_write(folder / "odometry.tum", tum.encode_tum(odo_traj))
         if mapper is None:
             atomic.atomic_write(folder / "trajectory.tum", tum.encode_tum(traj))
     except (OSError, atomic.MapSaveError) as e:
@@ -339,6 +348,7 @@ def main(args: argparse.Namespace) -> int:
             "write_s": None,
         },
         "pipeline": pipe.status(),
+        "slam": slam_info,
         "config": msgspec.to_builtins(cfg),
         "versions": mapsave.versions(),
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
@@ -369,8 +379,37 @@ def main(args: argparse.Namespace) -> int:
         f"{info.get('parser', {}).get('skipped_total', 0)}",
         file=sys.stderr,
     )
+    if slam_info is not None:
+        c = slam_info["counters"]
+        print(f"scout replay: slam: {c['nodes']} nodes, loops tried {c['loops_tried']}, accepted "
+              f"{c['loops_accepted']}, rejected {c['loops_rejected']}; solves {c['optimizations']} "
+              f"(max {slam_info['solve_s_max']:.3f} s)", file=sys.stderr)
     print(folder)
     return 0
+
+
+def _in_frame(P: np.ndarray, frame: str, off: Any) -> np.ndarray:
+    """Poses of base_link, or of the laser when ``[odometry.carmen] trajectory_frame = "laser"``."""
+    if frame == "laser" and off is not None:
+        return se2.compose(P, np.broadcast_to(np.asarray(off, dtype=np.float64), P.shape))
+    return P
+
+
+def _finish_slam(backend: Any, mapper: Any, cfg: ScoutConfig) -> Dict[str, Any]:
+    """The back end's final solve and, with mapping on, the grid rebuilt from the corrected nodes
+    (the map follows the graph); returns its status for session.json."""
+    from runtime.tasks.mapping.rebuild import rebuild
+
+    t0 = time.perf_counter()
+    backend.finish()
+    out = dict(backend.status())
+    out["final_solve_s"] = round(time.perf_counter() - t0, 4)
+    if mapper is not None and backend.closer.graph.loop_count():
+        t1 = time.perf_counter()
+        mapper.grid = rebuild(cfg.mapping, backend.node_scans, backend.node_poses())
+        out["map_rebuild_s"] = round(time.perf_counter() - t1, 4)
+        out["map_rebuilt_from"] = len(backend.node_scans)
+    return out
 
 
 def _replay_live_input(args: argparse.Namespace, path: Path) -> Optional[int]:

@@ -17,6 +17,7 @@ from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.recording import RecordingSettings
 from runtime.settings.sim import SimSettings
+from runtime.settings.slam import SlamSettings
 
 
 class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -32,6 +33,7 @@ class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     deskew: DeskewSettings = DeskewSettings()
     odometry: OdometrySettings = OdometrySettings()
     mapping: MappingSettings = MappingSettings()
+    slam: SlamSettings = SlamSettings()
     obstacles: ObstacleSettings = ObstacleSettings()
     decision: DecisionSettings = DecisionSettings()
     motor: MotorSettings = MotorSettings()

@@ -1,0 +1,320 @@
+"""2D SLAM back end: keyframe nodes on a pose graph, loop detection, verification, optimisation.
+
+The front end (:class:`algos.odometry.LaserOdometry`) gives every scan a pose in its odom frame.
+This back end keeps a node every ``node_distance`` m / ``node_angle`` rad of that trajectory, an
+odometry edge between consecutive nodes, and looks for loops:
+
+* **Candidates from the graph.** Nodes at least ``loop_min_travel`` m of travel older than the
+  newest, whose graph pose lies within a radius of it that grows with the travel since
+  (``loop_radius + loop_radius_per_m · travel``, capped): the further we walked, the less we know
+  where we are relative to that place. The nearest few, spread along the trajectory, are tried.
+* **Verification.** The new node's scan is matched (PL-ICP, :class:`algos.icp.Matcher` with a wide
+  correction limit) against the candidate and its chain neighbours, from the graph's guess. When
+  ICP fails or explains few points, the correlative matcher (:mod:`algos.correlative`) searches a
+  window around the guess and ICP refines its answer. A match is accepted only with a score of at
+  least ``loop_min_score``, no degenerate direction, and a small enough covariance; then either its
+  correction is small (it agrees with the graph as it is), or a second accepted match from a
+  nearby newer node implies the same correction (two independent matches agreeing on a drift is
+  what a false match in a repetitive corridor rarely does). Counted: tried / accepted / rejected
+  (with the reason).
+* **Optimisation.** :class:`algos.posegraph.PoseGraph` (sparse LM, dynamic covariance scaling on
+  loop edges judged against the drift expected over the loop's travel). At most every
+  ``optimize_every`` nodes, ``max_iterations`` steps: bounded per call.
+
+Every scan's corrected pose is its node's graph pose composed with the scan's offset from that
+node in the odom frame (:meth:`LoopCloser.trajectory`).
+
+Pure numpy/scipy (algos/): no I/O, nothing from runtime/ or drivers/.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from algos import correlative, se2
+from algos.icp import IcpParams, IcpResult, Matcher
+from algos.icp_reference import Reference
+from algos.icp_table import build_table, transform_table
+from algos.posegraph import LOOP, PoseGraph, PoseGraphParams, gate_information, information_from_covariance
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    """No defaults here: they live in ``[slam]`` (runtime/settings/slam.py)."""
+
+    graph: PoseGraphParams
+    search: correlative.CorrelativeParams
+    node_distance: float
+    node_angle: float
+    node_max_points: int
+    edge_sigma_xy: float
+    edge_sigma_xy_rel: float
+    edge_sigma_yaw: float
+    edge_sigma_yaw_rel: float
+    loop_every: int
+    loop_min_travel: float
+    loop_radius: float
+    loop_radius_per_m: float
+    loop_max_radius: float
+    loop_candidates: int
+    loop_submap_nodes: int
+    loop_min_score: float
+    loop_max_sigma_xy: float
+    loop_sigma_xy: float
+    loop_sigma_yaw: float
+    loop_free_xy: float
+    loop_free_yaw: float
+    loop_agree_xy: float
+    loop_agree_yaw: float
+    loop_pending_nodes: int
+    drift_xy_per_m: float
+    drift_yaw_per_m: float
+    correlative_min_score: float
+    optimize_every: int
+    final_iterations: int
+    #: table building (the odometry's keyframe settings)
+    max_segment_length: float
+    normal_window: int
+    max_flatness: float
+    segment_range_factor: float
+
+
+@dataclass
+class Node:
+    stamp: float
+    odom: np.ndarray
+    travel: float
+    points: np.ndarray  # ordered (N, 2) float32, body frame, NaN rows for no return
+    table: Optional[np.ndarray] = None  # body-frame reference table (built on first use)
+
+
+@dataclass
+class _Pending:
+    node_i: int
+    node_j: int
+    z: np.ndarray
+    info: np.ndarray
+    delta: np.ndarray  # the correction it implies, in the frame of node_j
+    made: int
+
+
+class LoopCloser:
+    """Feed every scan with :meth:`add`; read :meth:`trajectory` / ``counters`` (module doc)."""
+
+    def __init__(self, params: LoopParams, icp: IcpParams) -> None:
+        self.params = params
+        self.graph = PoseGraph(params.graph)
+        w = params.search.window_xy
+        self.matcher = Matcher(replace(icp, max_correction_xy=max(icp.max_correction_xy, w),
+                                       max_correction_theta=max(icp.max_correction_theta, params.search.window_yaw)))
+        self.nodes: List[Node] = []
+        #: per scan: (stamp, node index, offset of the scan from that node in the odom frame)
+        self.scans: List[Tuple[float, int, np.ndarray]] = []
+        self.pending: List[_Pending] = []
+        self.counters: Dict[str, int] = {"nodes": 0, "loops_tried": 0, "loops_accepted": 0, "loops_rejected": 0,
+                                         "correlative": 0, "optimizations": 0}
+        self.rejected: Dict[str, int] = {}
+        self.solve_seconds: List[float] = []
+        self._since_opt = 0
+        self._dirty = False
+
+    # -- input -------------------------------------------------------------------------------------
+    def add(self, stamp: float, odom_pose: Sequence[float], points: np.ndarray) -> bool:
+        """One scan: its front-end pose (odom) and its ordered points (body frame, NaN rows for no
+        return). Returns True when it became a node."""
+        prm = self.params
+        o = np.asarray(odom_pose, dtype=np.float64)
+        if self.nodes:
+            last = self.nodes[-1]
+            d = se2.between(last.odom, o)
+            if math.hypot(d[0], d[1]) < prm.node_distance and abs(d[2]) < prm.node_angle:
+                self.scans.append((stamp, len(self.nodes) - 1, d))
+                return False
+        self._add_node(stamp, o, points)
+        self.scans.append((stamp, len(self.nodes) - 1, np.zeros(3)))
+        return True
+
+    def _add_node(self, stamp: float, o: np.ndarray, points: np.ndarray) -> None:
+        prm = self.params
+        pts = np.asarray(points, dtype=np.float32)
+        if prm.node_max_points > 0 and pts.shape[0] > prm.node_max_points:
+            pts = pts[:: -(-pts.shape[0] // prm.node_max_points)]
+        if not self.nodes:
+            self.nodes.append(Node(stamp, o.copy(), 0.0, pts))
+            self.graph.add_node(o)
+            self.counters["nodes"] = 1
+            return
+        prev = self.nodes[-1]
+        z = se2.between(prev.odom, o)
+        dist = math.hypot(z[0], z[1])
+        self.nodes.append(Node(stamp, o.copy(), prev.travel + dist, pts))
+        j = self.graph.add_node(se2.compose(self.graph.poses[-1], z))
+        sxy = prm.edge_sigma_xy + prm.edge_sigma_xy_rel * dist
+        syaw = prm.edge_sigma_yaw + prm.edge_sigma_yaw_rel * abs(z[2])
+        self.graph.add_edge(j - 1, j, z, np.diag([1 / sxy ** 2, 1 / sxy ** 2, 1 / syaw ** 2]))
+        self.counters["nodes"] = len(self.nodes)
+        self._since_opt += 1
+        if prm.loop_every > 0 and j % prm.loop_every == 0:
+            self._detect(j)
+        if self._dirty and self._since_opt >= prm.optimize_every:
+            self.optimize(prm.graph.max_iterations)
+
+    # -- loops -------------------------------------------------------------------------------------
+    def candidates(self, j: int) -> List[int]:
+        """Older nodes near node ``j`` by the graph (see the module doc), nearest first."""
+        prm = self.params
+        travel = np.array([n.travel for n in self.nodes[:j]])
+        old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
+        if old.size == 0:
+            return []
+        X = self.graph.pose_array()
+        d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
+        r = np.minimum(prm.loop_radius + prm.loop_radius_per_m * (self.nodes[j].travel - travel[old]), prm.loop_max_radius)
+        near = old[d < r]
+        near = near[np.argsort(d[d < r], kind="stable")]
+        out: List[int] = []
+        for k in near:
+            if all(abs(int(k) - c) > 2 * prm.loop_submap_nodes for c in out):
+                out.append(int(k))
+            if len(out) >= prm.loop_candidates:
+                break
+        return out
+
+    def _table(self, n: Node) -> np.ndarray:
+        prm = self.params
+        if n.table is None:
+            n.table = build_table(n.points.astype(np.float64), prm.max_segment_length, prm.normal_window,
+                                  prm.max_flatness, prm.segment_range_factor)
+        return n.table
+
+    def _reference(self, k: int) -> Tuple[Reference, np.ndarray]:
+        """The candidate's submap (it and its chain neighbours) in the candidate's frame."""
+        lo, hi = max(0, k - self.params.loop_submap_nodes), min(len(self.nodes) - 1, k + self.params.loop_submap_nodes)
+        X = self.graph.poses
+        tables = []
+        for m in range(lo, hi + 1):
+            t = self._table(self.nodes[m])
+            if t.shape[0]:
+                tables.append(transform_table(t, se2.between(X[k], X[m])))
+        ref = Reference.from_tables(tables)
+        return ref, np.concatenate([t[:, :2] for t in tables]) if tables else np.zeros((0, 2))
+
+    def verify(self, k: int, j: int) -> Tuple[Optional[IcpResult], str]:
+        """Match node ``j``'s scan onto node ``k``'s submap from the graph's guess; (result, "") when
+        it passes score, degeneracy and covariance checks, else (result or None, reason)."""
+        prm = self.params
+        q = self.nodes[j].points.astype(np.float64)
+        q = q[np.isfinite(q[:, 0]) & np.isfinite(q[:, 1])]
+        if q.shape[0] < 20:
+            return None, "few_points"
+        ref, ref_pts = self._reference(k)
+        if ref_pts.shape[0] < 20:
+            return None, "few_map_points"
+        guess = se2.between(self.graph.poses[k], self.graph.poses[j])
+        res = self.matcher.match(ref, q, guess)
+        if not res.ok or res.score < prm.loop_min_score:
+            self.counters["correlative"] += 1
+            c = correlative.match(ref_pts, q, guess, prm.search)
+            if c.score < prm.correlative_min_score:
+                return res, "correlative_score"
+            res = self.matcher.match(ref, q, c.pose)
+        if not res.ok:
+            return res, res.reason or "icp_failed"
+        if res.score < prm.loop_min_score:
+            return res, "score"
+        if res.degenerate:
+            return res, "degenerate"
+        ev = np.linalg.eigvalsh(0.5 * (res.covariance[:2, :2] + res.covariance[:2, :2].T))
+        if not np.all(np.isfinite(ev)) or math.sqrt(max(float(ev[-1]), 0.0)) > prm.loop_max_sigma_xy:
+            return res, "covariance"
+        return res, ""
+
+    def _detect(self, j: int) -> None:
+        prm = self.params
+        self.pending = [p for p in self.pending if j - p.made <= prm.loop_pending_nodes]
+        for k in self.candidates(j):
+            self.counters["loops_tried"] += 1
+            res, why = self.verify(k, j)
+            if why or res is None:
+                self._reject(why or "no_result")
+                continue
+            z = res.pose
+            info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
+            delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
+            cand = _Pending(k, j, z, info, delta, j)
+            small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
+            partner = next((p for p in self.pending if p.node_j != j and self._agree(p, cand)), None)
+            if small or partner is not None:
+                self._accept(cand)
+                if partner is not None:
+                    self._accept(partner)
+                    self.pending.remove(partner)
+            else:
+                self.pending.append(cand)
+                self.counters["loops_pending"] = self.counters.get("loops_pending", 0) + 1
+
+    def _agree(self, a: _Pending, b: _Pending) -> bool:
+        """Two matches imply the same correction (compared at ``b``'s node, moved along the chain)."""
+        prm = self.params
+        X = self.graph.poses
+        # a's correction expressed at b's node: where a says node_j(a) is, carried by the chain to b
+        moved = se2.compose(se2.compose(X[a.node_i], a.z), se2.between(X[a.node_j], X[b.node_j]))
+        da = se2.between(X[b.node_j], moved)
+        d = da - b.delta
+        return math.hypot(d[0], d[1]) <= prm.loop_agree_xy and abs(se2.wrap(d[2])) <= prm.loop_agree_yaw
+
+    def _accept(self, c: _Pending) -> None:
+        prm = self.params
+        dist = self.nodes[c.node_j].travel - self.nodes[c.node_i].travel
+        gate = gate_information(c.info, dist, prm.drift_xy_per_m, prm.drift_yaw_per_m)
+        self.graph.add_edge(c.node_i, c.node_j, c.z, c.info, kind=LOOP, gate_information=gate)
+        self.counters["loops_accepted"] += 1
+        self._dirty = True
+
+    def _reject(self, why: str) -> None:
+        self.counters["loops_rejected"] += 1
+        self.rejected[why] = self.rejected.get(why, 0) + 1
+
+    # -- output ------------------------------------------------------------------------------------
+    def optimize(self, iterations: int = 0) -> None:
+        """Re-optimise the graph (bounded by ``iterations``, default the params')."""
+        st = self.graph.optimize(iterations)
+        self.solve_seconds.append(st.seconds)
+        self.counters["optimizations"] += 1
+        self._since_opt = 0
+        self._dirty = False
+
+    def finish(self) -> None:
+        """The final solve at the end of a log (``final_iterations``)."""
+        if self.graph.loop_count():
+            self.optimize(self.params.final_iterations)
+
+    def trajectory(self) -> np.ndarray:
+        """Corrected pose of every scan added, in order ``(N, 3)``."""
+        X = self.graph.pose_array()
+        if not self.scans:
+            return np.zeros((0, 3))
+        idx = np.array([s[1] for s in self.scans])
+        off = np.array([s[2] for s in self.scans]).reshape(-1, 3)
+        return se2.compose(X[idx], off)
+
+    def node_poses(self) -> np.ndarray:
+        return self.graph.pose_array()
+
+    def status(self) -> Dict[str, object]:
+        s = self.solve_seconds
+        return {
+            "counters": dict(self.counters),
+            "rejected": dict(self.rejected),
+            "loop_edges": self.graph.loop_count(),
+            "solve_s_max": round(max(s), 4) if s else 0.0,
+            "solve_s_total": round(sum(s), 4) if s else 0.0,
+            "downweighted": self.graph.last.downweighted,
+        }
+
+
+__all__ = ["LoopCloser", "LoopParams", "Node"]

@@ -1,0 +1,58 @@
+"""``[slam]``: the 2D SLAM back end (pose graph, loop closure) behind the odometry (issue 16).
+
+Off by default: with it off every trajectory is the odometry's, bit for bit. On, ``scout replay``
+writes the optimised trajectory as ``trajectory.tum`` (and the map from the corrected nodes) and the
+odometry's as ``odometry.tum``. See algos/loops.py for the method.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, List
+
+from runtime.settings.base import Section, doc
+
+
+class SlamSettings(Section, frozen=True, kw_only=True):
+    """``[slam]``: pose graph and loop closure."""
+
+    enabled: Annotated[bool, doc("run the back end (loop closure, optimised trajectory and map)")] = False
+    node_distance: Annotated[float, doc("a graph node every this much travel", "m", gt=0)] = 0.5
+    node_angle: Annotated[float, doc("... or this much turn", "rad", gt=0)] = 0.35
+    node_max_points: Annotated[int, doc("points kept per node (every k-th beam; 0 = all)", ge=0)] = 360
+    edge_sigma_xy: Annotated[float, doc("odometry edge: translation standard deviation", "m", gt=0)] = 0.01
+    edge_sigma_xy_rel: Annotated[float, doc("... plus this per metre of the edge", gt=0)] = 0.02
+    edge_sigma_yaw: Annotated[float, doc("odometry edge: yaw standard deviation", "rad", gt=0)] = 0.003
+    edge_sigma_yaw_rel: Annotated[float, doc("... plus this per radian of the edge's turn", gt=0)] = 0.02
+    loop_every: Annotated[int, doc("look for loops at every k-th node (0 = never)", ge=0)] = 2
+    loop_min_travel: Annotated[float, doc("a candidate is at least this much travel older", "m", ge=0)] = 15.0
+    loop_radius: Annotated[float, doc("candidates within this distance of the graph pose ...", "m", gt=0)] = 2.0
+    loop_radius_per_m: Annotated[float, doc("... plus this per metre travelled since the candidate", ge=0)] = 0.05
+    loop_max_radius: Annotated[float, doc("... at most this", "m", gt=0)] = 15.0
+    loop_candidates: Annotated[int, doc("candidates tried per node", ge=1)] = 2
+    loop_submap_nodes: Annotated[int, doc("a candidate's submap: it and this many chain neighbours each side", ge=0)] = 3
+    loop_min_score: Annotated[float, doc("a loop match explains at least this fraction of its points", ge=0, le=1)] = 0.35
+    loop_max_sigma_xy: Annotated[float, doc("a loop match's largest translation sigma is at most this", "m", gt=0)] = 0.1
+    loop_sigma_xy: Annotated[float, doc("loop edge: translation sigma floor (added to the match's)", "m", gt=0)] = 0.03
+    loop_sigma_yaw: Annotated[float, doc("loop edge: yaw sigma floor", "rad", gt=0)] = 0.01
+    loop_free_xy: Annotated[float, doc("a loop whose correction is below this is accepted alone", "m", ge=0)] = 0.25
+    loop_free_yaw: Annotated[float, doc("... and below this turn", "rad", ge=0)] = 0.05
+    loop_agree_xy: Annotated[float, doc("a larger correction needs a second match agreeing within this", "m", gt=0)] = 0.2
+    loop_agree_yaw: Annotated[float, doc("... and this", "rad", gt=0)] = 0.03
+    loop_pending_nodes: Annotated[int, doc("a match waits this many nodes for its partner", ge=1)] = 12
+    drift_xy_per_m: Annotated[float, doc("expected odometry drift per metre (the kernel's gate)", gt=0)] = 0.03
+    drift_yaw_per_m: Annotated[float, doc("expected yaw drift per metre (the kernel's gate)", "rad", gt=0)] = 0.005
+    correlative_min_score: Annotated[float, doc("the correlative search's best must score at least this", ge=0, le=1)] = 0.4
+    optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10
+    final_iterations: Annotated[int, doc("iterations of the final solve at the end of a log", ge=1)] = 30
+    graph_max_iterations: Annotated[int, doc("LM iterations per incremental solve (bounds its time)", ge=1)] = 5
+    graph_epsilon: Annotated[float, doc("stop when the largest step is below this", gt=0)] = 1e-4
+    graph_dcs_phi: Annotated[float, doc("dynamic covariance scaling Phi on loop edges (0 = off)", ge=0)] = 5.0
+    graph_lm_lambda: Annotated[float, doc("initial Levenberg-Marquardt damping", gt=0)] = 1e-4
+    search_resolution: Annotated[float, doc("correlative search: grid cell", "m", gt=0)] = 0.1
+    search_window_xy: Annotated[float, doc("correlative search: +- this around the guess", "m", gt=0)] = 3.0
+    search_window_yaw: Annotated[float, doc("correlative search: +- this turn", "rad", gt=0)] = 0.5
+    search_levels: Annotated[int, doc("correlative search: coarse level (blocks of 2^k cells)", ge=0, le=6)] = 3
+    search_max_points: Annotated[int, doc("correlative search: at most this many scan points", ge=10)] = 200
+
+    def check(self) -> List[str]:
+        return []
