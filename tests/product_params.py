@@ -16,8 +16,12 @@ from algos.decision import DriveDecision, Ramp
 from algos.icp import IcpParams, Matcher
 from algos.imu import ImuFilterParams, RotationHistory
 from algos.obstacles import Footprint, ObstacleParams
+from algos.correlative import CorrelativeParams
 from algos.odometry import OdometryParams
+from algos.posegraph import PoseGraphParams
 from runtime.pipeline2d import icp_params, odometry_params
+from runtime.settings.slam import SlamSettings
+from runtime.tasks.slam import loop_params
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
 from runtime.settings.obstacles import ObstacleSettings
@@ -52,6 +56,16 @@ def table(**overrides: Any) -> dict:
 def matcher(**overrides: Any) -> Matcher:
     """A matcher on the ``[odometry.icp]`` defaults, with ``overrides``."""
     return Matcher(icp(**overrides))
+
+
+def posegraph(**overrides: Any) -> PoseGraphParams:
+    """``[slam] graph_*`` defaults, with ``overrides``."""
+    return replace(loop_params(SlamSettings(), OdometrySettings()).graph, **overrides)
+
+
+def correlative(**overrides: Any) -> CorrelativeParams:
+    """``[slam] search_*`` defaults, with ``overrides``."""
+    return replace(loop_params(SlamSettings(), OdometrySettings()).search, **overrides)
 
 
 def odometry(**overrides: Any) -> OdometryParams:

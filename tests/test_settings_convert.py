@@ -21,6 +21,7 @@ from algos.decision import DriveDecision, Ramp
 from algos.icp import IcpParams
 from algos.imu import ImuFilterParams
 from algos.obstacles import Hysteresis, ObstacleParams
+from algos.loops import LoopParams
 from algos.odometry import OdometryParams
 from runtime.pipeline2d import icp_params, odometry_params
 from runtime.settings.convert import to_params
@@ -28,9 +29,11 @@ from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
 from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import IcpSettings, OdometrySettings
+from runtime.settings.slam import SlamSettings
 from runtime.tasks.decision import drive_decision
 from runtime.tasks.imu import params_from_settings
 from runtime.tasks.obstacles import cloud_params, params_from
+from runtime.tasks.slam import loop_params
 
 _OBSTACLE_TASK = {
     "enabled": "builds the task",
@@ -145,6 +148,14 @@ PAIRS = [
             "tick": "the task's timer",
             "start_mode": "mode at start",
         },
+    ),
+    Pair(
+        SlamSettings,
+        LoopParams,
+        lambda s: loop_params(s, OdometrySettings()),
+        caller={k: "[odometry]'s keyframe-table settings" for k in
+                ("max_segment_length", "normal_window", "max_flatness", "segment_range_factor")},
+        settings_only={"enabled": "builds the back end"},
     ),
 ]
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 
 from algos import se2
-from algos.correlative import CorrelativeParams, match
+from algos.correlative import match
+from tests.product_params import correlative
 from tests.test_odometry_pipeline import raycast, room_world
 
 
@@ -21,7 +22,7 @@ def test_finds_a_pose_half_a_metre_and_ten_degrees_off() -> None:
     ref = _points((0.0, 0.0, 0.0))
     truth = np.array([0.4, -0.3, math.radians(8.0)])
     q = _points(tuple(truth))
-    prm = CorrelativeParams(resolution=0.05, window_xy=1.0, window_yaw=math.radians(20), levels=3, max_points=200)
+    prm = correlative(resolution=0.05, window_xy=1.0, window_yaw=math.radians(20), levels=3, max_points=200)
     res = match(ref, q, (0.0, 0.0, 0.0), prm)
     d = se2.between(truth, res.pose)
     assert math.hypot(d[0], d[1]) < 0.08 and abs(d[2]) < math.radians(1.5), res

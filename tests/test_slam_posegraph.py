@@ -9,8 +9,9 @@ import numpy as np
 
 from algos import se2
 from algos.posegraph import LOOP, PoseGraph, PoseGraphParams, gate_information
+from tests.product_params import posegraph
 
-PRM = PoseGraphParams(max_iterations=30, epsilon=1e-6, dcs_phi=1.0, lm_lambda=1e-4)
+PRM = posegraph(max_iterations=30, epsilon=1e-6, dcs_phi=1.0)
 INFO = np.diag([1 / 0.05**2, 1 / 0.05**2, 1 / 0.02**2])
 
 
@@ -84,7 +85,7 @@ def test_a_false_loop_is_downweighted_and_does_not_bend_the_map() -> None:
     err = np.linalg.norm(X[:, :2] - truth[:, :2], axis=1)
     assert err.max() < 0.6
     # without the kernel the same false edge pulls the two places together
-    g2 = _noisy_graph(truth, np.random.default_rng(2), PoseGraphParams(30, 1e-6, 0.0, 1e-4))
+    g2 = _noisy_graph(truth, np.random.default_rng(2), posegraph(max_iterations=30, epsilon=1e-6, dcs_phi=0.0))
     g2.add_edge(0, n - 1, se2.between(truth[0], truth[-1]), INFO * 10, kind=LOOP)
     g2.add_edge(5, 25, [0.0, 0.0, 0.0], INFO * 10, kind=LOOP)
     g2.optimize()
