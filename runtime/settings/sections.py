@@ -18,6 +18,7 @@ from runtime.settings.odometry import OdometrySettings
 from runtime.settings.recording import RecordingSettings
 from runtime.settings.rosbag import RosbagSettings
 from runtime.settings.sim import SimSettings
+from runtime.settings.slam import SlamSettings
 from runtime.settings.viz import VizSettings
 
 
@@ -34,6 +35,7 @@ class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     deskew: DeskewSettings = DeskewSettings()
     odometry: OdometrySettings = OdometrySettings()
     mapping: MappingSettings = MappingSettings()
+    slam: SlamSettings = SlamSettings()
     obstacles: ObstacleSettings = ObstacleSettings()
     decision: DecisionSettings = DecisionSettings()
     motor: MotorSettings = MotorSettings()
