@@ -84,7 +84,13 @@ def device(type_name: str) -> DeviceType:
 
 
 def task_modules() -> List[types.ModuleType]:
-    return _modules("runtime.tasks")
+    """Every task module; each must offer ``build(app)`` (helpers a task uses live in its package or
+    elsewhere in runtime/, never loose in runtime/tasks)."""
+    mods = _modules("runtime.tasks")
+    bad = [m.__name__ for m in mods if not callable(getattr(m, "build", None))]
+    if bad:
+        raise TypeError(f"task modules without build(app): {', '.join(bad)}")
+    return mods
 
 
 def command_modules() -> List[types.ModuleType]:

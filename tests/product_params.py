@@ -22,7 +22,7 @@ from algos.odometry import OdometryParams
 from algos.posegraph import PoseGraphParams
 from runtime.pipeline2d import icp_params, odometry_params
 from runtime.settings.slam import SlamSettings
-from runtime.tasks.slam import loop_params
+from runtime.tasks.mapping.slam import loop_params
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
 from runtime.settings.mapping import MappingSettings

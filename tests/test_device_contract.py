@@ -199,3 +199,11 @@ def test_wit_i2c_twin_publishes_the_scripted_motion_and_zeroes_yaw(run_dir: Path
             await asyncio.wait_for(task, 30.0)
 
     run_async(main())
+
+
+def test_every_task_module_builds() -> None:
+    """runtime/tasks holds tasks only: each module offers build(app) (the App calls every one)."""
+    from runtime import registry
+
+    mods = registry.task_modules()
+    assert mods and all(callable(m.build) for m in mods)

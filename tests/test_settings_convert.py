@@ -36,7 +36,7 @@ from runtime.tasks.decision import drive_decision
 from runtime.tasks.imu import params_from_settings
 from runtime.tasks.mapping.builder import grid_params
 from runtime.tasks.obstacles import cloud_params, params_from
-from runtime.tasks.slam import loop_params
+from runtime.tasks.mapping.slam import loop_params
 
 _OBSTACLE_TASK = {
     "enabled": "builds the task",

@@ -24,6 +24,8 @@ from typing import Any, Dict, Iterable, Optional, Sequence, Tuple
 
 import numpy as np
 
+from drivers.formats.mcap_writer import McapWriter
+
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
 _STR = {"type": "string"}
@@ -177,8 +179,6 @@ def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float
     ``sensors``: ``(frame, xyz, yaw)``). Everything is stamped from the trajectory; the map and the
     whole path are logged at its first stamp so Foxglove shows them from the start of playback.
     None when the grid alone would not fit in ``max_bytes``."""
-    from drivers.formats.mcap_writer import McapWriter
-
     traj = np.asarray(traj, dtype=np.float64).reshape(-1, 4)
     t0 = float(traj[0, 0]) if traj.shape[0] else 0.0
     ns = lambda t: int(round(max(t, 0.0) * 1e9))  # noqa: E731

@@ -34,6 +34,10 @@ shared with other work is most of the tail; the budget is checked against the ra
 
 from __future__ import annotations
 
+# Scout modules are imported inside the functions that use them, on purpose: `scout` imports every
+# command and bench module to build its parser, and `scout status` must not pay for numpy, scipy and
+# the App (docs/architecture.md, "Where a line belongs").
+
 import argparse
 import asyncio
 import collections

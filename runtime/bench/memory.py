@@ -17,6 +17,10 @@ Budgets (BRIEF §4): <= 150 MB for the handheld profile, <= 300 MB with the Mid-
 
 from __future__ import annotations
 
+# Scout modules are imported inside the functions that use them, on purpose: `scout` imports every
+# command and bench module to build its parser, and `scout status` must not pay for numpy, scipy and
+# the App (docs/architecture.md, "Where a line belongs").
+
 import argparse
 import asyncio
 import math

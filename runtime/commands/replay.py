@@ -20,6 +20,10 @@ snapshot, versions, counters, per-stage timings, speed). Both are written atomic
 
 from __future__ import annotations
 
+# Scout modules are imported inside the functions that use them, on purpose: `scout` imports every
+# command and bench module to build its parser, and `scout status` must not pay for numpy, scipy and
+# the App (docs/architecture.md, "Where a line belongs").
+
 import argparse
 import datetime as _dt
 import json
@@ -336,7 +340,7 @@ def main(args: argparse.Namespace) -> int:
         mapper = OfflineMapper(cfg.mapping)
     backend = None
     if cfg.slam.enabled:
-        from runtime.tasks.slam import SlamBackend
+        from runtime.tasks.mapping.slam import SlamBackend
 
         backend = SlamBackend(cfg.slam, cfg.odometry)
     map_time = [0.0]
