@@ -103,6 +103,16 @@ class DeviceType(ABC):
         return f"<device type {self.name}>"
 
 
+
+class Twin:
+    """Put first in an emulator type's bases (``class LakibeamTwin(Twin, Lakibeam)``): the emulator
+    inherits the real type's order, chain, shutdown and feeder, and has no twin and no decode command
+    of its own (``scout decode`` is the real type's)."""
+
+    twin: ClassVar[Optional[str]] = None
+    decode_help: ClassVar[str] = ""
+    decoder: ClassVar[Optional[DecodeCommand]] = None
+
 def validate(dt: DeviceType) -> List[str]:
     """Contract problems of one device type (empty when it is well formed)."""
     cls = type(dt)

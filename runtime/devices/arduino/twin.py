@@ -10,6 +10,7 @@ from typing import Any
 
 from runtime.devices.base import DeviceContext
 from runtime.emulators.arduino import ArduinoEmulator, Firmware
+from runtime.devices.contract import Twin
 
 from .config import ArduinoEmulatorConfig
 from .device import Arduino
@@ -56,15 +57,12 @@ def emulator_for(ctx: DeviceContext) -> Any:
     return _EMULATORS.get(ctx)
 
 
-class ArduinoTwin(Arduino):
+class ArduinoTwin(Twin, Arduino):
     """``type = "arduino-emulator"``: the ``arduino`` type (order, shutdown, feeder) on the firmware twin."""
 
     name = "arduino-emulator"
     config = ArduinoEmulatorConfig
     twin_of = "arduino"
-    twin = None
-    decode_help = ""
-    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await _run_emulator(ctx)

@@ -13,6 +13,7 @@ from typing import Any, Awaitable, Optional
 
 from runtime.devices.base import DeviceContext
 from runtime.emulators.button import ButtonTwin, EvdevTwin, Pcf8574Twin, SysfsTwin
+from runtime.devices.contract import Twin
 
 from .config import EvdevButtonEmulatorConfig, Pcf8574ButtonEmulatorConfig, SysfsButtonEmulatorConfig
 from .device import EvdevButton, Pcf8574Button, SysfsButton, _run_evdev, _run_pcf8574, _run_sysfs
@@ -42,13 +43,12 @@ async def _run_twin(ctx: DeviceContext, twin: ButtonTwin, runner: Awaitable[None
         twin.close()
 
 
-class EvdevButtonTwin(EvdevButton):
+class EvdevButtonTwin(Twin, EvdevButton):
     """``type = "button-evdev-emulator"``."""
 
     name = "button-evdev-emulator"
     config = EvdevButtonEmulatorConfig
     twin_of = "button-evdev"
-    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         cfg: EvdevButtonEmulatorConfig = ctx.config  # type: ignore[assignment]
@@ -56,26 +56,24 @@ class EvdevButtonTwin(EvdevButton):
         await _run_twin(ctx, twin, _run_evdev(ctx, path=twin.path))
 
 
-class SysfsButtonTwin(SysfsButton):
+class SysfsButtonTwin(Twin, SysfsButton):
     """``type = "button-sysfs-emulator"``."""
 
     name = "button-sysfs-emulator"
     config = SysfsButtonEmulatorConfig
     twin_of = "button-sysfs"
-    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         twin = SysfsTwin(ctx.config.active_low)
         await _run_twin(ctx, twin, _run_sysfs(ctx, value_path=twin.path))
 
 
-class Pcf8574ButtonTwin(Pcf8574Button):
+class Pcf8574ButtonTwin(Twin, Pcf8574Button):
     """``type = "button-pcf8574-emulator"``."""
 
     name = "button-pcf8574-emulator"
     config = Pcf8574ButtonEmulatorConfig
     twin_of = "button-pcf8574"
-    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         cfg: Pcf8574ButtonEmulatorConfig = ctx.config  # type: ignore[assignment]

@@ -12,6 +12,7 @@ from runtime.devices.base import DeviceContext
 from runtime.emulators.lakibeam import Faults, LakibeamEmulator, LakibeamHttpFake, StaticPose
 from runtime.sim.scenario import scenario_for
 from runtime.sim.world import World
+from runtime.devices.contract import Twin
 
 from .config import LakibeamEmulatorConfig
 from .device import Lakibeam, _Driver
@@ -93,15 +94,12 @@ async def run_emulator(ctx: DeviceContext) -> None:
         ctx.app.status_providers.pop(f"lakibeam-emulator:{ctx.name}", None)
 
 
-class LakibeamTwin(Lakibeam):
+class LakibeamTwin(Twin, Lakibeam):
     """``type = "lakibeam-emulator"``: the ``lakibeam`` type (feeder, chain) against the twin."""
 
     name = "lakibeam-emulator"
     config = LakibeamEmulatorConfig
     twin_of = "lakibeam"
-    twin = None
-    decode_help = ""
-    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await run_emulator(ctx)

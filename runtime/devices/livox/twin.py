@@ -11,6 +11,7 @@ from runtime.devices.base import DeviceContext
 from runtime.emulators.livox.emulator import LivoxEmulator
 from runtime.emulators.livox.state import EmulatorOptions, Faults
 from runtime.sim.scenario import scenario_for
+from runtime.devices.contract import Twin
 
 from .config import LivoxEmulatorConfig
 from .device import Livox, _run_driver
@@ -81,15 +82,12 @@ async def _run_emulator(ctx: DeviceContext) -> None:
 _TWINS: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
 
 
-class LivoxTwin(Livox):
+class LivoxTwin(Twin, Livox):
     """``type = "livox-emulator"``: the ``livox`` type (shutdown, feeder) with the twin started first."""
 
     name = "livox-emulator"
     config = LivoxEmulatorConfig
     twin_of = "livox"
-    twin = None
-    decode_help = ""
-    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await _run_emulator(ctx)

@@ -15,6 +15,7 @@ from runtime.emulators.pty import PtyPort
 from runtime.emulators.wit_i2c import WitI2cBusEmulator, scripted_motion
 from runtime.emulators.wt61c import Corruption, ScriptedMotion, SensorModel, Wt61cEmulator
 from runtime.sim.scenario import scenario_for
+from runtime.devices.contract import Twin
 
 from .commands import register, unregister
 from .config import WitI2cEmulatorConfig, Wt61cEmulatorConfig
@@ -97,15 +98,12 @@ async def run_emulator(ctx: DeviceContext) -> None:
             shutil.rmtree(tmpdir, ignore_errors=True)
 
 
-class Wt61cTwin(Wt61c):
+class Wt61cTwin(Twin, Wt61c):
     """``type = "wt61c-emulator"``: the ``wt61c`` type (feeder) on the pty twin."""
 
     name = "wt61c-emulator"
     config = Wt61cEmulatorConfig
     twin_of = "wt61c"
-    twin = None
-    decode_help = ""
-    decoder = None
 
     async def run(self, ctx: DeviceContext) -> None:
         await run_emulator(ctx)
@@ -127,13 +125,12 @@ def make_i2c_emulator(ctx: DeviceContext, cfg: WitI2cEmulatorConfig) -> WitI2cBu
     return WitI2cBusEmulator(motion, cfg.address, cfg.update_rate, noise=cfg.noise, seed=cfg.seed)
 
 
-class WitI2cTwin(WitI2c):
+class WitI2cTwin(Twin, WitI2c):
     """``type = "wit-i2c-emulator"``: the real I²C driver (thread, stamping, commands) on a fake bus."""
 
     name = "wit-i2c-emulator"
     config = WitI2cEmulatorConfig
     twin_of = "wit-i2c"
-    twin = None
 
     async def run(self, ctx: DeviceContext) -> None:
         emu = make_i2c_emulator(ctx, ctx.config)
