@@ -5,6 +5,10 @@
   of the absolute and squared translational (m) and rotational (deg) errors over all relations whose
   two stamps are found in the trajectory (nearest pose within ``--tolerance``), and the counts.
 * ``--ground-truth FILE`` (TUM): ATE after SE(2) alignment, and RPE over ``--delta`` seconds.
+* ``--ground-truth FILE --3d`` (implied when either file is KITTI 3x4, ``r11 r12 r13 tx ... tz`` a
+  line): ATE after a rigid SE(3) alignment (no scale), RPE between consecutive frames, and the end
+  drift as a share of the reference's path (``algos.metrics3d``). A KITTI file's stamps come from
+  ``--times FILE`` or, when the counts agree, from the TUM file beside it.
 
 TRAJECTORY is a TUM file (``timestamp x y z qx qy qz qw``; only x, y and the yaw are used). Exit
 status 1 when a file cannot be read or no relation / pose could be associated.
@@ -16,11 +20,13 @@ import argparse
 import json
 import math
 import sys
-from typing import Any, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
 from algos.metrics import Relations, ate, relation_metric, rpe
+from algos.metrics3d import evaluate
+from drivers.formats.poses3d import is_kitti, read_kitti, read_times, read_tum3d
 from runtime.commands.common import positive_float
 
 NAME = "eval"
@@ -51,27 +57,45 @@ def load_relations(path: str) -> Relations:
 
 
 def load_tum(path: str) -> Tuple[np.ndarray, np.ndarray]:
-    """Read a TUM trajectory as stamps ``(N,)`` and planar poses ``(N, 3)`` (yaw from the quaternion)."""
-    rows = []
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        for n, line in enumerate(f, 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.split()
-            if len(parts) != 8:
-                raise ValueError(f"{path}:{n}: a TUM line has 8 fields (t x y z qx qy qz qw), got {len(parts)}")
-            try:
-                vals = [float(v) for v in parts]
-            except ValueError:
-                raise ValueError(f"{path}:{n}: not a number in {s[:60]!r}") from None
-            if not all(math.isfinite(v) for v in vals):
-                raise ValueError(f"{path}:{n}: non-finite value")
-            rows.append(vals)
-    a = np.array(rows, dtype=np.float64).reshape(-1, 8)
-    qx, qy, qz, qw = a[:, 4], a[:, 5], a[:, 6], a[:, 7]
-    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    return a[:, 0], np.stack([a[:, 1], a[:, 2], yaw], axis=1)
+    """Read a TUM trajectory as stamps ``(N,)`` and planar poses ``(N, 3)`` (yaw from the rotation)."""
+    st, T = read_tum3d(path)
+    yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
+    return st, np.stack([T[:, 0, 3], T[:, 1, 3], yaw], axis=1)
+
+
+def load_poses3d(path: str, times: Optional[str], count_stamps: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Stamps and 4x4 poses of a TUM or KITTI 3x4 file. A KITTI file takes its stamps from ``times``
+    (one a line), else from ``count_stamps`` (another trajectory's, when the counts agree)."""
+    if not is_kitti(path):
+        return read_tum3d(path)
+    T = read_kitti(path)
+    if times:
+        st = read_times(times)
+    elif count_stamps is not None:
+        st = np.asarray(count_stamps, dtype=np.float64)
+    else:
+        raise ValueError(f"{path}: a KITTI pose file has no stamps; give --times FILE")
+    if st.shape[0] != T.shape[0]:
+        raise ValueError(f"{path}: {T.shape[0]} poses but {st.shape[0]} times")
+    return st, T
+
+
+def _eval3d(args: argparse.Namespace, tol: float) -> Dict[str, Any]:
+    """The 3D report: ATE after the rigid SE(3) alignment, RPE per frame, end drift."""
+    kt, kg = is_kitti(args.trajectory), is_kitti(args.ground_truth)
+    if kt and kg and not args.times:
+        et = read_kitti(args.trajectory)
+        gt = read_kitti(args.ground_truth)
+        if et.shape[0] != gt.shape[0]:
+            raise ValueError("two KITTI files without --times must have the same number of poses")
+        es = gs = np.arange(et.shape[0], dtype=np.float64)
+    elif kt:
+        gs, gt = load_poses3d(args.ground_truth, args.times)
+        es, et = load_poses3d(args.trajectory, args.times, gs)
+    else:
+        es, et = load_poses3d(args.trajectory, args.times)
+        gs, gt = load_poses3d(args.ground_truth, args.times, es)
+    return evaluate(es, et, gs, gt, tol)
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -84,18 +108,25 @@ def register(p: argparse.ArgumentParser) -> None:
         help="largest stamp difference for an association (default 0.001 s for relations, 0.02 s for TUM)",
     )
     p.add_argument("--delta", type=positive_float, default=1.0, metavar="S", help="RPE step with --ground-truth (default 1 s)")
+    p.add_argument("--3d", action="store_true", dest="three_d",
+                   help="3D report (SE(3) ATE, RPE per frame, end drift); implied when a file is KITTI 3x4")
+    p.add_argument("--times", metavar="FILE", default=None,
+                   help="times of the KITTI 3x4 file(s), one a line (default: the TUM file's stamps, same count)")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        stamps, poses = load_tum(args.trajectory)
-    except (OSError, ValueError) as e:
-        print(f"scout eval: {e}", file=sys.stderr)
-        return 1
     out: Any
     try:
-        if args.relations:
+        three_d = bool(args.ground_truth) and (
+            args.three_d or is_kitti(args.trajectory) or is_kitti(args.ground_truth))
+        if three_d:
+            tol = args.tolerance if args.tolerance is not None else 0.02
+            out = {"metric": "ATE (rigid SE(3) alignment) / RPE per frame / end drift", "trajectory": args.trajectory,
+                   "reference": args.ground_truth, "tolerance_s": tol, **_eval3d(args, tol)}
+            ok = out["ate_m"]["matched"] > 0
+        elif args.relations:
+            stamps, poses = load_tum(args.trajectory)
             rel = load_relations(args.relations)
             tol = args.tolerance if args.tolerance is not None else 1e-3
             out = relation_metric(stamps, poses, rel, tol)
@@ -103,6 +134,7 @@ def main(args: argparse.Namespace) -> int:
                    "reference": args.relations, "tolerance_s": tol, **out}
             ok = out["matched"] > 0
         else:
+            stamps, poses = load_tum(args.trajectory)
             gs, gp = load_tum(args.ground_truth)
             tol = args.tolerance if args.tolerance is not None else 0.02
             out = {
