@@ -68,6 +68,19 @@ def exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected back onto SO(3) (nearest rotation by SVD): products of many
+    small updates drift from orthogonality by rounding."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, 2] *= -1.0
+        R = U @ Vt
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = R
+    return out
+
+
 def inv(T: np.ndarray) -> np.ndarray:
     """Inverse of one transform (4, 4) or a stack (N, 4, 4)."""
     T = np.asarray(T, dtype=np.float64)

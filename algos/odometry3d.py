@@ -1,0 +1,148 @@
+"""3D LiDAR(-inertial) odometry: scan-to-map registration against a bounded local voxel map.
+
+The choice (issue 17 asked to study KISS-ICP and FAST-LIO2 and say why): KISS-ICP's structure.
+FAST-LIO2's iterated EKF couples IMU propagation and a point-to-plane update against an incremental
+k-d tree (ikd-Tree); its accuracy rests on a fast incremental tree and per-point plane fits that are
+C++ territory, and on a well-calibrated IMU noise model. KISS-ICP's pipeline is a few vectorisable
+steps (voxel downsampling, one nearest-neighbour query per iteration, a 6x6 solve) whose only tuning
+is the voxel size, and it reaches FAST-LIO2-class accuracy on keyframe data. The IMU enters here as
+(1) the rotation part of the motion prior when given, and (2) per-point deskew before registration
+(:mod:`algos.deskew3d`), which is what it buys most on a handheld.
+
+Per frame (points in the sensor frame, one stamp):
+
+1. keep points with ``min_range <= |p| <= max_range``;
+2. ``frame`` = one point per voxel of ``voxel_size * frame_voxel_ratio`` (what goes into the map),
+   ``source`` = ``frame`` downsampled again at ``voxel_size * source_voxel_ratio`` (what is
+   registered): KISS-ICP's two voxel sizes, 0.5 and 1.5;
+3. prediction = last pose composed with the last frame-to-frame motion (constant velocity), its
+   rotation replaced by the IMU's when the caller gives one;
+4. :func:`algos.register3d.register` against the map with the adaptive threshold;
+5. on a keyframe (moved ``keyframe_distance`` m or turned ``keyframe_angle`` rad since the last
+   one; 0 and 0 make every frame one) ``frame`` is added to the :class:`algos.voxelmap.VoxelMap`
+   (``voxel_size``, ``max_points_per_voxel``, radius ``map_distance``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional
+
+import numpy as np
+
+from algos import se3
+from algos.register3d import AdaptiveThreshold, RegisterParams, ThresholdParams, register
+from algos.voxelmap import VoxelMap, voxel_downsample
+
+
+@dataclass(frozen=True)
+class Odometry3DParams:
+    """Fields and types only; defaults live in ``runtime/settings/lio.py`` (``[lio]``)."""
+
+    voxel_size: float
+    frame_voxel_ratio: float
+    source_voxel_ratio: float
+    max_points_per_voxel: int
+    neighbour_reach: float
+    min_range: float
+    max_range: float
+    map_distance: float
+    initial_threshold: float
+    min_motion: float
+    max_iterations: int
+    convergence: float
+    keyframe_distance: float
+    keyframe_angle: float
+
+
+@dataclass(frozen=True)
+class Frame3D:
+    """The result of one frame: world-from-sensor pose, 6x6 covariance (tx ty tz rx ry rz), the
+    registration's iterations / inliers / rms, the threshold used, whether it was a keyframe, and the
+    points added to the map (world frame; empty when not a keyframe)."""
+
+    stamp: float
+    pose: np.ndarray
+    covariance: np.ndarray
+    iterations: int
+    inliers: int
+    rms: float
+    sigma: float
+    keyframe: bool
+    frame_world: np.ndarray
+
+
+class Odometry3D:
+    """Stateful 3D odometry (see the module doc); world = the first frame's sensor frame, or the
+    ``initial`` pose given (a gravity-aligned start)."""
+
+    def __init__(self, params: Odometry3DParams, initial: Optional[np.ndarray] = None) -> None:
+        self.p = params
+        self.map = VoxelMap(params.voxel_size, params.max_points_per_voxel, params.map_distance)
+        self.threshold = AdaptiveThreshold(ThresholdParams(params.initial_threshold, params.min_motion, params.max_range))
+        self._reg = RegisterParams(params.max_iterations, params.convergence)
+        self.pose = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
+        self.delta = np.eye(4)
+        self._key_pose: Optional[np.ndarray] = None
+        self.stamps: List[float] = []
+        self.poses: List[np.ndarray] = []
+        self.frames = 0
+        self.keyframes = 0
+
+    def prediction(self, imu_rotation: Optional[np.ndarray] = None) -> np.ndarray:
+        """The prior of the next pose: constant velocity, with the IMU's frame-to-frame rotation
+        (sensor frame, previous -> current) in place of the last rotation when given."""
+        d = self.delta.copy()
+        if imu_rotation is not None:
+            d[:3, :3] = imu_rotation
+        return self.pose @ d
+
+    def preprocess(self, points: np.ndarray) -> tuple:
+        """``(frame, source)`` point sets of a raw frame (see the module doc, steps 1-2)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        r2 = np.einsum("ij,ij->i", p, p)
+        p = p[np.isfinite(r2) & (r2 >= self.p.min_range ** 2) & (r2 <= self.p.max_range ** 2)]
+        frame = p[voxel_downsample(p, self.p.voxel_size * self.p.frame_voxel_ratio)]
+        source = frame[voxel_downsample(frame, self.p.voxel_size * self.p.source_voxel_ratio)]
+        return frame, source
+
+    def _is_keyframe(self, pose: np.ndarray) -> bool:
+        if self._key_pose is None or (self.p.keyframe_distance <= 0 and self.p.keyframe_angle <= 0):
+            return True
+        d = se3.inv(self._key_pose) @ pose
+        moved = float(np.linalg.norm(d[:3, 3]))
+        turned = float(np.linalg.norm(se3.so3_log(d[:3, :3])))
+        return (self.p.keyframe_distance > 0 and moved >= self.p.keyframe_distance) or (
+            self.p.keyframe_angle > 0 and turned >= self.p.keyframe_angle)
+
+    def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None) -> Frame3D:
+        """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it)."""
+        frame, source = self.preprocess(points)
+        pred = self.prediction(imu_rotation)
+        sigma = self.threshold.sigma
+        if self.map.empty or source.shape[0] < 6:
+            pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf) if not self.map.empty else np.zeros((6, 6)), 0, 0, 0.0
+        else:
+            reach = min(3.0 * sigma, self.p.voxel_size * self.p.neighbour_reach)
+            r = register(source, self.map.tree(), self.map.points, pred, reach, sigma, self._reg)
+            pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
+            self.threshold.update(se3.inv(pred) @ pose)
+        self.delta = se3.inv(self.pose) @ pose
+        self.pose = pose
+        key = self._is_keyframe(pose)
+        fw = se3.transform(pose, frame) if key else np.zeros((0, 3))
+        if key:
+            self.map.update(fw, pose[:3, 3])
+            self._key_pose = pose
+            self.keyframes += 1
+        self.frames += 1
+        self.stamps.append(float(stamp))
+        self.poses.append(pose)
+        return Frame3D(float(stamp), pose, cov, its, n_in, rms, sigma, key, fw)
+
+    def trajectory(self) -> tuple:
+        """``(stamps (N,), poses (N, 4, 4))`` so far."""
+        return np.array(self.stamps), (np.stack(self.poses) if self.poses else np.zeros((0, 4, 4)))
+
+
+__all__ = ["Frame3D", "Odometry3D", "Odometry3DParams"]

@@ -1,0 +1,143 @@
+"""Scan-to-map registration in 3D: robust Gauss-Newton ICP and KISS-ICP's adaptive threshold.
+
+Method (facts from Vizzo et al., "KISS-ICP: In Defense of Point-to-Point ICP", IEEE RA-L 8(2), 2023,
+and its public C++ code, re-derived here in numpy):
+
+* **Point-to-point** residuals ``r_i = T s_i - q_i`` against the nearest map point ``q_i`` within the
+  correspondence distance, weighted by the Geman-McClure kernel ``w = k^2 / (k + |r|^2)^2`` (``k`` the
+  kernel scale), solved by Gauss-Newton on a left perturbation ``T <- exp(dx) T`` with the Jacobian
+  ``[I3 | -[T s]x]`` (translation first, then rotation). Point-to-point and not point-to-plane: no
+  normals to estimate (a per-frame k-NN plus 3x3 eigen-solves would cost as much as the whole ICP),
+  and on the sparse, non-repetitive Livox pattern KISS-ICP shows the same accuracy.
+* **Adaptive threshold**: the deviation between the constant-velocity prediction and the registered
+  pose, measured as the largest point displacement it causes within ``max_range`` (``|t| + 2
+  max_range sin(theta / 2)``), is collected when it exceeds ``min_motion``; the
+  threshold ``sigma`` is the root mean square of those deviations and ``initial_threshold``. Correspondences farther than ``3 sigma`` are rejected and the kernel scale is ``sigma / 3``.
+* **Correspondences**: one ``cKDTree.query`` over all source points per iteration, with
+  ``distance_upper_bound`` so rejected points cost nothing more.
+* **Covariance** of the result (6x6, order tx ty tz rx ry rz, in the world frame of the left
+  perturbation): ``s^2 (J^T W J)^-1`` with ``s^2`` the weighted residual variance per coordinate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Tuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from algos import se3
+
+
+@dataclass(frozen=True)
+class RegisterParams:
+    """Gauss-Newton stopping rules (defaults live in the settings, ``runtime/settings/lio.py``)."""
+
+    max_iterations: int
+    convergence: float  # |dx| (m and rad together) below which the iteration stops
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One registration: pose, 6x6 covariance, and what it took."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    iterations: int
+    inliers: int
+    rms: float
+
+
+def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Weighted normal equations for the residuals ``src_w - tgt``: ``(dx, H, w, weighted sse)``."""
+    r = src_w - tgt
+    r2 = np.einsum("ij,ij->i", r, r)
+    w = (kernel * kernel) / (kernel + r2) ** 2 if kernel > 0 else np.ones(r2.shape)
+    x, y, z = src_w[:, 0], src_w[:, 1], src_w[:, 2]
+    # J rows for residual components (tx ty tz | rx ry rz): d(Ts) = v - [Ts]x w_rot
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    sw = float(np.sum(w))
+    wx, wy, wz = w * x, w * y, w * z
+    H[:3, :3] = np.eye(3) * sw
+    # translation-rotation block: sum w * (-[p]x)
+    B = np.array([
+        [0.0, np.sum(wz), -np.sum(wy)],
+        [-np.sum(wz), 0.0, np.sum(wx)],
+        [np.sum(wy), -np.sum(wx), 0.0],
+    ])
+    H[:3, 3:] = B
+    H[3:, :3] = B.T
+    # rotation block: sum w * [p]x^T [p]x = sum w (|p|^2 I - p p^T)
+    P = src_w.T @ (src_w * w[:, None])
+    H[3:, 3:] = np.eye(3) * np.trace(P) - P
+    g[:3] = (w[:, None] * r).sum(axis=0)
+    # rotation part of J^T r: (-[p]x)^T r = [p]x r = p x r
+    g[3:] = (w[:, None] * np.cross(src_w, r)).sum(axis=0)
+    dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
+    return dx, H, w, float(np.sum(w * r2))
+
+
+def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial: np.ndarray,
+             max_distance: float, kernel: float, params: RegisterParams) -> Registration:
+    """Align ``source`` (sensor frame, (N, 3)) to the map starting from ``initial`` (4x4)."""
+    T = np.array(initial, dtype=np.float64)
+    H = np.eye(6)
+    sse, n_in, it = 0.0, 0, 0
+    for it in range(1, params.max_iterations + 1):
+        src_w = source @ T[:3, :3].T + T[:3, 3]
+        dist, idx = tree.query(src_w, k=1, distance_upper_bound=max_distance)
+        ok = np.isfinite(dist)
+        n_in = int(np.count_nonzero(ok))
+        if n_in < 6:
+            break
+        dx, H, _, sse = _gn_step(src_w[ok], map_points[idx[ok]], kernel)
+        T = se3.exp(np.r_[dx[3:], dx[:3]]) @ T
+        if float(np.linalg.norm(dx)) < params.convergence:
+            break
+    dof = max(3 * n_in - 6, 1)
+    s2 = sse / dof
+    try:
+        cov = np.linalg.inv(H) * s2
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), math.inf)
+    rms = math.sqrt(sse / max(n_in, 1))
+    return Registration(se3.orthonormalize(T), cov, it, n_in, rms)
+
+
+@dataclass(frozen=True)
+class ThresholdParams:
+    """KISS-ICP's adaptive threshold (defaults in the settings)."""
+
+    initial_threshold: float  # m, sigma before any frame moved enough
+    min_motion: float  # m, model deviations of frames that moved less are not collected
+    max_range: float  # m, the range the rotation deviation is measured at
+
+
+class AdaptiveThreshold:
+    """Running RMS of the prediction's deviation (see the module doc)."""
+
+    def __init__(self, params: ThresholdParams) -> None:
+        self.p = params
+        # The initial threshold counts as one sample, so the first deviations blend into it rather
+        # than replacing it (KISS-ICP's estimator behaves this way: one 1.0 m deviation after the
+        # 2.0 m start gives sqrt((4 + 1) / 2) = 1.58 m).
+        self._sse = params.initial_threshold ** 2
+        self._n = 1
+
+    def update(self, deviation: np.ndarray) -> None:
+        """Collect the deviation ``pred^-1 @ est`` (4x4) of a frame when it exceeds ``min_motion``."""
+        th = float(np.linalg.norm(se3.so3_log(deviation[:3, :3])))
+        err = float(np.linalg.norm(deviation[:3, 3])) + 2.0 * self.p.max_range * math.sin(0.5 * th)
+        if err > self.p.min_motion:
+            self._sse += err * err
+            self._n += 1
+
+    @property
+    def sigma(self) -> float:
+        return math.sqrt(self._sse / self._n)
+
+
+__all__ = ["AdaptiveThreshold", "Registration", "RegisterParams", "ThresholdParams", "register"]

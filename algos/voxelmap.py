@@ -1,0 +1,99 @@
+"""Voxel grids for 3D odometry: downsampling, and a bounded local map around the sensor.
+
+Voxel keys are the three integer cell indices packed into one int64 (21 bits each, offset so that
+negative indices pack too: +-2^20 cells, +-1,048 km at 1 mm cells), so one numpy sort or ``unique``
+groups points by voxel; no Python dict, no per-point loop.
+
+:class:`VoxelMap` keeps at most ``max_points_per_voxel`` points in each voxel of ``voxel_size`` (the
+first ones that arrived: later points of a full voxel add nothing new at that resolution), and drops
+every point further than ``max_distance`` from the sensor at each update, so its size is bounded by the
+volume of that ball whatever the length of the run. The points are kept sorted by voxel key: the
+existing points are one sorted run, so numpy's stable sort (timsort) of existing + new costs about
+the new points' sort plus one merge. :meth:`VoxelMap.tree` is a ``scipy.spatial.cKDTree`` over all
+map points, rebuilt only when the map changed, used for every correspondence query of a frame.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 key per point (N, 3) for cells of edge ``voxel`` (m)."""
+    idx = np.floor(points / voxel).astype(np.int64) + _OFF
+    np.clip(idx, 0, _MASK, out=idx)
+    return (idx[:, 0] << (2 * _BITS)) | (idx[:, 1] << _BITS) | idx[:, 2]
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point per occupied voxel (the first in input order), ascending: the KISS-ICP
+    choice of keeping a measured point rather than a centroid (no smearing across surfaces)."""
+    if points.shape[0] == 0 or voxel <= 0:
+        return np.arange(points.shape[0])
+    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
+    first.sort()
+    return first
+
+
+class VoxelMap:
+    """Bounded local map of points, at most ``max_points_per_voxel`` per voxel of ``voxel_size``,
+    none further than ``max_distance`` from the last sensor position."""
+
+    def __init__(self, voxel_size: float, max_points_per_voxel: int, max_distance: float) -> None:
+        if voxel_size <= 0 or max_points_per_voxel < 1 or max_distance <= 0:
+            raise ValueError("voxel_size > 0, max_points_per_voxel >= 1 and max_distance > 0 are required")
+        self.voxel_size = float(voxel_size)
+        self.cap = int(max_points_per_voxel)
+        self.max_distance = float(max_distance)
+        self.points = np.zeros((0, 3))
+        self.keys = np.zeros(0, dtype=np.int64)
+        self._tree: Optional[cKDTree] = None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def empty(self) -> bool:
+        return self.points.shape[0] == 0
+
+    def voxels(self) -> int:
+        """Number of occupied voxels."""
+        return int(np.count_nonzero(np.diff(self.keys)) + 1) if self.keys.size else 0
+
+    def update(self, points_world: np.ndarray, sensor_position: np.ndarray) -> None:
+        """Add points (world frame), then drop those further than ``max_distance`` from the sensor."""
+        pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        origin = np.asarray(sensor_position, dtype=np.float64).reshape(3)
+        if pts.shape[0]:
+            near_new = np.einsum("ij,ij->i", pts - origin, pts - origin) <= self.max_distance ** 2
+            pts = pts[near_new]
+            allp = np.concatenate([self.points, pts])
+            allk = np.concatenate([self.keys, voxel_keys(pts, self.voxel_size)])
+            order = np.argsort(allk, kind="stable")  # existing points first within a voxel
+            k = allk[order]
+            start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+            rank = np.arange(k.size) - np.repeat(start, np.diff(np.r_[start, k.size]))
+            keep = order[rank < self.cap]
+            self.points, self.keys = allp[keep], allk[keep]
+        d = self.points - origin
+        near = np.einsum("ij,ij->i", d, d) <= self.max_distance ** 2
+        if not near.all():
+            self.points, self.keys = self.points[near], self.keys[near]
+        self._tree = None
+
+    def tree(self) -> cKDTree:
+        """KD-tree over the map points (built once per map change; ``balanced_tree=False`` builds in
+        about half the time and queries as fast on scattered LiDAR points)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
+        return self._tree
+
+
+__all__ = ["VoxelMap", "voxel_downsample", "voxel_keys"]
