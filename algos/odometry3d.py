@@ -59,7 +59,7 @@ class Odometry3DParams:
 class Frame3D:
     """The result of one frame: world-from-sensor pose, 6x6 covariance (tx ty tz rx ry rz), the
     registration's iterations / inliers / rms, the threshold used, whether it was a keyframe, and the
-    points added to the map (world frame; empty when not a keyframe)."""
+    points added to the map (world frame; empty when not a keyframe) with their indices in the input."""
 
     stamp: float
     pose: np.ndarray
@@ -70,6 +70,7 @@ class Frame3D:
     sigma: float
     keyframe: bool
     frame_world: np.ndarray
+    frame_index: np.ndarray
 
 
 class Odometry3D:
@@ -98,13 +99,15 @@ class Odometry3D:
         return self.pose @ d
 
     def preprocess(self, points: np.ndarray) -> tuple:
-        """``(frame, source)`` point sets of a raw frame (see the module doc, steps 1-2)."""
+        """``(frame, source, frame_index)`` of a raw frame (see the module doc, steps 1-2);
+        ``frame_index`` are the frame points' indices in ``points`` (for their intensities)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         r2 = np.einsum("ij,ij->i", p, p)
-        p = p[np.isfinite(r2) & (r2 >= self.p.min_range ** 2) & (r2 <= self.p.max_range ** 2)]
-        frame = p[voxel_downsample(p, self.p.voxel_size * self.p.frame_voxel_ratio)]
+        keep = np.flatnonzero(np.isfinite(r2) & (r2 >= self.p.min_range ** 2) & (r2 <= self.p.max_range ** 2))
+        fi = keep[voxel_downsample(p[keep], self.p.voxel_size * self.p.frame_voxel_ratio)]
+        frame = p[fi]
         source = frame[voxel_downsample(frame, self.p.voxel_size * self.p.source_voxel_ratio)]
-        return frame, source
+        return frame, source, fi
 
     def _is_keyframe(self, pose: np.ndarray) -> bool:
         if self._key_pose is None or (self.p.keyframe_distance <= 0 and self.p.keyframe_angle <= 0):
@@ -117,7 +120,7 @@ class Odometry3D:
 
     def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None) -> Frame3D:
         """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it)."""
-        frame, source = self.preprocess(points)
+        frame, source, fi = self.preprocess(points)
         pred = self.prediction(imu_rotation)
         sigma = self.threshold.sigma
         if self.map.empty or source.shape[0] < 6:
@@ -138,7 +141,7 @@ class Odometry3D:
         self.frames += 1
         self.stamps.append(float(stamp))
         self.poses.append(pose)
-        return Frame3D(float(stamp), pose, cov, its, n_in, rms, sigma, key, fw)
+        return Frame3D(float(stamp), pose, cov, its, n_in, rms, sigma, key, fw, fi if key else fi[:0])
 
     def trajectory(self) -> tuple:
         """``(stamps (N,), poses (N, 4, 4))`` so far."""

@@ -96,4 +96,41 @@ class VoxelMap:
         return self._tree
 
 
-__all__ = ["VoxelMap", "voxel_downsample", "voxel_keys"]
+class VoxelCloud:
+    """A global cloud for saving (``cloud.pcd``): one point per voxel of ``voxel`` (the first seen),
+    at most ``max_points``: when it would grow past that, the voxel doubles and the cloud is thinned
+    to it, so memory stays bounded on any length of run and the cloud stays evenly spread."""
+
+    def __init__(self, voxel: float, max_points: int) -> None:
+        if voxel <= 0 or max_points < 1:
+            raise ValueError("voxel > 0 and max_points >= 1 are required")
+        self.voxel = float(voxel)
+        self.max_points = int(max_points)
+        self.points = np.zeros((0, 3))
+        self.intensity = np.zeros(0)
+        self._keys = np.zeros(0, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def add(self, points: np.ndarray, intensity: Optional[np.ndarray] = None) -> None:
+        """Add world points (and their intensities; zeros when absent)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        inten = np.zeros(pts.shape[0]) if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(-1)
+        keys = voxel_keys(pts, self.voxel)
+        _, first = np.unique(keys, return_index=True)
+        new = first[~np.isin(keys[first], self._keys, assume_unique=True)]
+        self.points = np.concatenate([self.points, pts[new]])
+        self.intensity = np.concatenate([self.intensity, inten[new]])
+        self._keys = np.union1d(self._keys, keys[new])
+        while self.points.shape[0] > self.max_points:
+            self.voxel *= 2.0
+            k = voxel_keys(self.points, self.voxel)
+            self._keys, idx = np.unique(k, return_index=True)
+            idx.sort()
+            self.points, self.intensity = self.points[idx], self.intensity[idx]
+        if self._keys.size != self.points.shape[0]:  # pragma: no cover - invariant
+            raise AssertionError("voxel cloud keys out of step")
+
+
+__all__ = ["VoxelCloud", "VoxelMap", "voxel_downsample", "voxel_keys"]

@@ -125,6 +125,7 @@ def save_session(
     free_thresh: float = 0.196,
     png: bool = True,
     png_level: int = 1,
+    extra_files: Optional[Mapping[str, Content]] = None,
 ) -> SaveResult:
     """Write a whole session folder (map.pgm, map.yaml, map.png, trajectory.tum, session.json) as one
     atomic commit; raises :class:`MapSaveError` with the reason when it cannot.
@@ -132,7 +133,9 @@ def save_session(
     ``trajectory``: ``(N, 4)`` ``[stamp, x, y, yaw]`` (or see :func:`trajectory_array`). ``meta`` goes
     into session.json as is (plus a ``map`` and a ``save`` section). CPU-heavy (classification,
     compression): call it off the event loop. This is also the entry point for offline tools
-    (``scout replay``) that feed an :class:`~algos.grid.OccupancyGrid` themselves.
+    (``scout replay``) that feed an :class:`~algos.grid.OccupancyGrid` themselves. ``extra_files``
+    (name -> content) join the same commit and replace a file of the same name (the 3D pipeline's
+    ``cloud.pcd`` and its 3D ``trajectory.tum``).
     """
     d = Path(folder)
     timings: Dict[str, float] = {}
@@ -162,6 +165,7 @@ def save_session(
     t3 = time.perf_counter()
     timings["png_s"] = t3 - t2
     files[TRAJECTORY] = encode_tum(traj)
+    files.update(extra_files or {})
     info = dict(meta or {})
     info["map"] = {
         "width": w,

@@ -11,6 +11,7 @@ from runtime.settings.core import BusSettings, ControlSettings, HealthSettings, 
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.deskew import DeskewSettings
 from runtime.settings.imu import ImuSettings
+from runtime.settings.lio import LioSettings
 from runtime.settings.mapping import MappingSettings
 from runtime.settings.motor import MotorSettings
 from runtime.settings.obstacles import ObstacleSettings
@@ -31,6 +32,7 @@ class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     imu: ImuSettings = ImuSettings()
     deskew: DeskewSettings = DeskewSettings()
     odometry: OdometrySettings = OdometrySettings()
+    lio: LioSettings = LioSettings()
     mapping: MappingSettings = MappingSettings()
     obstacles: ObstacleSettings = ObstacleSettings()
     decision: DecisionSettings = DecisionSettings()

@@ -1,0 +1,51 @@
+"""``[lio]``: 3D LiDAR(-inertial) odometry (``algos.odometry3d``), its 3D map and the 2D grid cut from it.
+
+The defaults are the ones measured on the shared Livox Avia keyframes (``scout bench lio3d``; README
+"3D odometry"): KISS-ICP's structure with its published defaults (voxel 1.0 m, 20 points per voxel,
+ratios 0.5 and 1.5, initial threshold 2 m, 0.1 m minimum motion) and a nearest-neighbour reach of
+2 voxels, which is what KISS-ICP's 27-voxel neighbourhood search reaches.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, List
+
+from runtime.settings.base import Section, doc
+
+
+class LioSettings(Section, frozen=True, kw_only=True):
+    """``[lio]``: 3D odometry, the saved ``cloud.pcd`` and the grid from a height band."""
+
+    voxel_size: Annotated[float, doc("map voxel edge (the KISS-ICP voxel size)", "m", gt=0.01, le=10)] = 1.0
+    frame_voxel_ratio: Annotated[
+        float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5
+    source_voxel_ratio: Annotated[
+        float, doc("registration points: frame downsampled again at this x voxel_size", gt=0, le=10)] = 1.5
+    max_points_per_voxel: Annotated[int, doc("points kept per map voxel", ge=1, le=1000)] = 20
+    neighbour_reach: Annotated[
+        float, doc("correspondences at most this x voxel_size away (and 3 sigma)", gt=0, le=10)] = 2.0
+    min_range: Annotated[float, doc("points nearer the sensor are dropped (carrier, rover body)", "m", ge=0)] = 0.0
+    max_range: Annotated[float, doc("points farther are dropped; also the threshold's lever arm", "m", gt=0)] = 100.0
+    map_distance: Annotated[float, doc("map points farther than this from the sensor are dropped", "m", gt=0)] = 100.0
+    initial_threshold: Annotated[float, doc("adaptive threshold before any motion was seen", "m", gt=0)] = 2.0
+    min_motion: Annotated[float, doc("prediction deviations below this do not update the threshold", "m", ge=0)] = 0.1
+    max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame", ge=1, le=1000)] = 500
+    convergence: Annotated[float, doc("stop when a step |dx| (m and rad) is below this", gt=0)] = 1e-4
+    keyframe_distance: Annotated[
+        float, doc("the map takes a frame after this much motion since the last (0 and angle 0: every frame)", "m",
+                   ge=0)] = 0.0
+    keyframe_angle: Annotated[float, doc("... or this much rotation", "rad", ge=0)] = 0.0
+    # -- outputs -----------------------------------------------------------------------------------
+    cloud_voxel: Annotated[float, doc("cloud.pcd keeps one point per voxel of this size", "m", gt=0.01)] = 0.2
+    cloud_max_points: Annotated[
+        int, doc("cloud.pcd point cap (the voxel grows until the cloud fits)", ge=1000)] = 2_000_000
+    grid_z_min: Annotated[float, doc("lower edge of the height band cut into map.pgm (world z)", "m")] = -0.3
+    grid_z_max: Annotated[float, doc("upper edge of the height band", "m")] = 0.5
+
+    def check(self) -> List[str]:
+        problems = []
+        if not self.grid_z_min < self.grid_z_max:
+            problems.append("grid_z_max: must be above grid_z_min")
+        if not self.min_range < self.max_range:
+            problems.append("max_range: must be above min_range")
+        return problems
