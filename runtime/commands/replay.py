@@ -31,6 +31,7 @@ import msgspec
 import numpy as np
 
 from algos import se2
+from drivers.formats import atomic as atomic_mod
 from runtime import config as config_mod
 from runtime.commands.common import Progress
 from runtime.settings.sections import ScoutConfig
@@ -263,6 +264,8 @@ def main(args: argparse.Namespace) -> int:
     from runtime import mapsave
 
     path = Path(args.input)
+    if path.is_dir():
+        return _replay_scan_folder(args, path)
     if not path.is_file():
         print(f"scout replay: {path}: no such file", file=sys.stderr)
         return 1
@@ -366,6 +369,42 @@ def main(args: argparse.Namespace) -> int:
         f"{info.get('parser', {}).get('skipped_total', 0)}",
         file=sys.stderr,
     )
+    print(folder)
+    return 0
+
+
+def _replay_scan_folder(args: argparse.Namespace, path: Path) -> int:
+    """A folder of PCD scans with ``times.txt``: the 3D odometry (:mod:`runtime.pipeline3d`); writes
+    cloud.pcd, trajectory.tum (3D), map.pgm/map.yaml/map.png and session.json in one commit."""
+    from runtime import mapsave, pipeline3d
+
+    cfg = _load_cfg(args.config)
+    try:
+        scans, _ = pipeline3d.scan_folder(path)
+    except (OSError, ValueError) as e:
+        print(f"scout replay: {e}", file=sys.stderr)
+        return 1
+    progress = Progress.for_stream(args.progress, "scout replay")
+    t0 = time.perf_counter()
+    try:
+        pipe, _ = pipeline3d.run_folder(
+            path, cfg.lio, cfg.mapping, on_frame=lambda i, f: progress.update((i + 1) / len(scans), i + 1, f"{i + 1} scans"))
+    except (OSError, ValueError) as e:
+        print(f"scout replay: {path}: {e}", file=sys.stderr)
+        return 1
+    progress.close()
+    wall = time.perf_counter() - t0
+    folder = run_folder(Path(args.out), path.name or "scans")
+    meta = {"input": str(path), "kind": "pcd-folder", "config": msgspec.to_builtins(cfg), "versions": mapsave.versions(),
+            "counters": dict(pipe.run.counters), "wall_s": round(wall, 3)}
+    try:
+        pipe.save(folder, meta, cfg.mapping.occupied_thresh, cfg.mapping.free_thresh)
+    except atomic_mod.MapSaveError as e:
+        print(f"scout replay: cannot save the session: {e}", file=sys.stderr)
+        return 1
+    c = pipe.run.counters
+    print(f"scout replay: {c['frames']} scans, {c['keyframes']} keyframes, {len(pipe.run.cloud)} cloud points, "
+          f"{pipe.cpu_median_ms():.1f} ms CPU per scan (median)", file=sys.stderr)
     print(folder)
     return 0
 
