@@ -22,10 +22,13 @@ from algos.icp import IcpParams
 from algos.imu import ImuFilterParams
 from algos.obstacles import Hysteresis, ObstacleParams
 from algos.odometry import OdometryParams
+from algos.odometry3d import Odometry3DParams
 from runtime.pipeline2d import icp_params, odometry_params
+from runtime.pipeline3d import odometry_params as lio_odometry_params
 from runtime.settings.convert import to_params
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
+from runtime.settings.lio import LioSettings
 from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import IcpSettings, OdometrySettings
 from runtime.tasks.decision import drive_decision
@@ -145,6 +148,13 @@ PAIRS = [
             "tick": "the task's timer",
             "start_mode": "mode at start",
         },
+    ),
+    Pair(
+        LioSettings,
+        Odometry3DParams,
+        lio_odometry_params,
+        settings_only={k: "runtime.pipeline3d outputs (cloud.pcd, the height-band grid)" for k in (
+            "cloud_voxel", "cloud_max_points", "grid_z_min", "grid_z_max")},
     ),
 ]
 
