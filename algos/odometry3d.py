@@ -44,6 +44,10 @@ class Odometry3DParams:
     source_voxel_ratio: float
     max_points_per_voxel: int
     neighbour_reach: float
+    kernel_ratio: float
+    point_to_plane: bool
+    normal_neighbours: int
+    planarity: float
     min_range: float
     max_range: float
     map_distance: float
@@ -127,7 +131,12 @@ class Odometry3D:
             pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf) if not self.map.empty else np.zeros((6, 6)), 0, 0, 0.0
         else:
             reach = min(3.0 * sigma, self.p.voxel_size * self.p.neighbour_reach)
-            r = register(source, self.map.tree(), self.map.points, pred, reach, sigma, self._reg)
+            normals = None
+            if self.p.point_to_plane:
+                self.map.estimate_normals(self.p.normal_neighbours, self.p.planarity)
+                normals = self.map.normals
+            r = register(source, self.map.tree(), self.map.points, pred, reach, sigma * self.p.kernel_ratio, self._reg,
+                         normals)
             pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
             self.threshold.update(se3.inv(pred) @ pose)
         self.delta = se3.inv(self.pose) @ pose

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -50,8 +50,9 @@ class Registration:
     rms: float
 
 
-def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Weighted normal equations for the residuals ``src_w - tgt``: ``(dx, H, w, weighted sse)``."""
+def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float, solve: bool = True) -> Tuple[Any, np.ndarray, np.ndarray, float]:
+    """Weighted normal equations for the residuals ``src_w - tgt``: ``(dx, H, w, weighted sse)``
+    (with ``solve=False``: ``(None, H, g, sse)``)."""
     r = src_w - tgt
     r2 = np.einsum("ij,ij->i", r, r)
     w = (kernel * kernel) / (kernel + r2) ** 2 if kernel > 0 else np.ones(r2.shape)
@@ -76,13 +77,31 @@ def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.ndar
     g[:3] = (w[:, None] * r).sum(axis=0)
     # rotation part of J^T r: (-[p]x)^T r = [p]x r = p x r
     g[3:] = (w[:, None] * np.cross(src_w, r)).sum(axis=0)
+    if not solve:
+        return None, H, g, float(np.sum(w * r2))
     dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
     return dx, H, w, float(np.sum(w * r2))
 
 
+def _plane_step(src_w: np.ndarray, tgt: np.ndarray, nrm: np.ndarray, kernel: float) -> Tuple[np.ndarray, np.ndarray, float]:
+    """Weighted normal equations of point-to-plane residuals ``n . (src_w - tgt)``: ``(H, g, sse)``;
+    Jacobian row ``[n | p x n]`` (``p`` the moved source point)."""
+    r = np.einsum("ij,ij->i", src_w - tgt, nrm)
+    r2 = r * r
+    w = (kernel * kernel) / (kernel + r2) ** 2 if kernel > 0 else np.ones(r2.shape)
+    J = np.empty((r.size, 6))
+    J[:, :3] = nrm
+    J[:, 3:] = np.cross(src_w, nrm)
+    Jw = J * w[:, None]
+    return Jw.T @ J, Jw.T @ r, float(np.sum(w * r2))
+
+
 def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial: np.ndarray,
-             max_distance: float, kernel: float, params: RegisterParams) -> Registration:
-    """Align ``source`` (sensor frame, (N, 3)) to the map starting from ``initial`` (4x4)."""
+             max_distance: float, kernel: float, params: RegisterParams,
+             normals: Optional[np.ndarray] = None) -> Registration:
+    """Align ``source`` (sensor frame, (N, 3)) to the map starting from ``initial`` (4x4). With
+    ``normals`` (one per map point, NaN where the map has no plane) a correspondence on a plane is a
+    point-to-plane residual (one row), the others point-to-point (three rows)."""
     T = np.array(initial, dtype=np.float64)
     H = np.eye(6)
     sse, n_in, it = 0.0, 0, 0
@@ -93,7 +112,17 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
         n_in = int(np.count_nonzero(ok))
         if n_in < 6:
             break
-        dx, H, _, sse = _gn_step(src_w[ok], map_points[idx[ok]], kernel)
+        sw, tg = src_w[ok], map_points[idx[ok]]
+        if normals is None:
+            dx, H, _, sse = _gn_step(sw, tg, kernel)
+        else:
+            nr = normals[idx[ok]]
+            pl = np.isfinite(nr[:, 0])
+            H, g, sse = _plane_step(sw[pl], tg[pl], nr[pl], kernel)
+            if not pl.all():
+                _, H2, g2, sse2 = _gn_step(sw[~pl], tg[~pl], kernel, solve=False)
+                H, g, sse = H + H2, g + g2, sse + sse2
+            dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
         T = se3.exp(np.r_[dx[3:], dx[:3]]) @ T
         if float(np.linalg.norm(dx)) < params.convergence:
             break

@@ -54,6 +54,8 @@ class VoxelMap:
         self.max_distance = float(max_distance)
         self.points = np.zeros((0, 3))
         self.keys = np.zeros(0, dtype=np.int64)
+        self.normals = np.zeros((0, 3))
+        self._pending = np.zeros(0, dtype=bool)
         self._tree: Optional[cKDTree] = None
 
     def __len__(self) -> int:
@@ -76,17 +78,42 @@ class VoxelMap:
             pts = pts[near_new]
             allp = np.concatenate([self.points, pts])
             allk = np.concatenate([self.keys, voxel_keys(pts, self.voxel_size)])
+            alln = np.concatenate([self.normals, np.full(pts.shape, np.nan)])
+            allq = np.concatenate([self._pending, np.ones(pts.shape[0], dtype=bool)])
             order = np.argsort(allk, kind="stable")  # existing points first within a voxel
             k = allk[order]
             start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
             rank = np.arange(k.size) - np.repeat(start, np.diff(np.r_[start, k.size]))
             keep = order[rank < self.cap]
-            self.points, self.keys = allp[keep], allk[keep]
+            self.points, self.keys, self.normals, self._pending = allp[keep], allk[keep], alln[keep], allq[keep]
         d = self.points - origin
         near = np.einsum("ij,ij->i", d, d) <= self.max_distance ** 2
         if not near.all():
             self.points, self.keys = self.points[near], self.keys[near]
+            self.normals, self._pending = self.normals[near], self._pending[near]
         self._tree = None
+
+    def estimate_normals(self, neighbours: int, planarity: float) -> int:
+        """Normals of the points added since the last call, from their ``neighbours`` nearest map
+        points (the smallest principal axis of their scatter); NaN where the scatter is not flat
+        (smallest eigenvalue >= ``planarity`` x the middle one) or too few neighbours. Points keep
+        their normal afterwards (a plane does not change as the map densifies around it). Returns
+        how many were estimated."""
+        todo = np.flatnonzero(self._pending)
+        if todo.size == 0 or self.points.shape[0] < 3:
+            return 0
+        k = min(int(neighbours), self.points.shape[0])
+        _, nb = self.tree().query(self.points[todo], k=k)
+        q = self.points[nb]  # (n, k, 3)
+        c = q - q.mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", c, c)
+        evals, evecs = np.linalg.eigh(cov)
+        flat = evals[:, 0] < planarity * evals[:, 1]
+        n = evecs[:, :, 0]
+        n[~flat] = np.nan
+        self.normals[todo] = n
+        self._pending[todo] = False
+        return int(todo.size)
 
     def tree(self) -> cKDTree:
         """KD-tree over the map points (built once per map change; ``balanced_tree=False`` builds in

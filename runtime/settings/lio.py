@@ -24,6 +24,14 @@ class LioSettings(Section, frozen=True, kw_only=True):
     max_points_per_voxel: Annotated[int, doc("points kept per map voxel", ge=1, le=1000)] = 20
     neighbour_reach: Annotated[
         float, doc("correspondences at most this x voxel_size away (and 3 sigma)", gt=0, le=10)] = 2.0
+    kernel_ratio: Annotated[
+        float, doc("Geman-McClure kernel scale = this x the adaptive threshold sigma", gt=0, le=10)] = 1.0
+    point_to_plane: Annotated[
+        bool, doc("point-to-plane residuals where the map is flat (normals from map neighbours); else point-to-point")
+    ] = False
+    normal_neighbours: Annotated[int, doc("map points a normal is fitted to", ge=3, le=50)] = 8
+    planarity: Annotated[
+        float, doc("a fit is a plane when its smallest scatter eigenvalue < this x the middle one", gt=0, le=1)] = 0.1
     min_range: Annotated[float, doc("points nearer the sensor are dropped (carrier, rover body)", "m", ge=0)] = 0.0
     max_range: Annotated[float, doc("points farther are dropped; also the threshold's lever arm", "m", gt=0)] = 100.0
     map_distance: Annotated[float, doc("map points farther than this from the sensor are dropped", "m", gt=0)] = 100.0
