@@ -2,8 +2,10 @@
 
 The defaults are the ones measured on the shared Livox Avia keyframes (``scout bench lio3d``; README
 "3D odometry"): KISS-ICP's structure with its published defaults (voxel 1.0 m, 20 points per voxel,
-ratios 0.5 and 1.5, initial threshold 2 m, 0.1 m minimum motion) and a nearest-neighbour reach of
-2 voxels, which is what KISS-ICP's 27-voxel neighbourhood search reaches.
+ratios 0.5 and 1.5, initial threshold 2 m, 0.1 m minimum motion), a nearest-neighbour reach of
+2 voxels (about what KISS-ICP's 27-voxel neighbourhood search reaches), and point-to-plane residuals
+where the map is flat (planarity 0.3): on those scans ATE 0.15 m against 0.21 m point-to-point, in
+fewer iterations. ``voxel_size = 0.5`` gives ATE 0.073 m at about 3x the CPU.
 """
 
 from __future__ import annotations
@@ -28,10 +30,10 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("Geman-McClure kernel scale = this x the adaptive threshold sigma", gt=0, le=10)] = 1.0
     point_to_plane: Annotated[
         bool, doc("point-to-plane residuals where the map is flat (normals from map neighbours); else point-to-point")
-    ] = False
+    ] = True
     normal_neighbours: Annotated[int, doc("map points a normal is fitted to", ge=3, le=50)] = 8
     planarity: Annotated[
-        float, doc("a fit is a plane when its smallest scatter eigenvalue < this x the middle one", gt=0, le=1)] = 0.1
+        float, doc("a fit is a plane when its smallest scatter eigenvalue < this x the middle one", gt=0, le=1)] = 0.3
     min_range: Annotated[float, doc("points nearer the sensor are dropped (carrier, rover body)", "m", ge=0)] = 0.0
     max_range: Annotated[float, doc("points farther are dropped; also the threshold's lever arm", "m", gt=0)] = 100.0
     map_distance: Annotated[float, doc("map points farther than this from the sensor are dropped", "m", gt=0)] = 100.0
