@@ -55,6 +55,7 @@ class Odometry3DParams:
     min_motion: float
     max_iterations: int
     convergence: float
+    prior_translation: float
     keyframe_distance: float
     keyframe_angle: float
 
@@ -85,7 +86,7 @@ class Odometry3D:
         self.p = params
         self.map = VoxelMap(params.voxel_size, params.max_points_per_voxel, params.map_distance)
         self.threshold = AdaptiveThreshold(ThresholdParams(params.initial_threshold, params.min_motion, params.max_range))
-        self._reg = RegisterParams(params.max_iterations, params.convergence)
+        self._reg = RegisterParams(params.max_iterations, params.convergence, params.prior_translation)
         self.pose = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
         self.delta = np.eye(4)
         self._key_pose: Optional[np.ndarray] = None

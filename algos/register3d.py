@@ -37,6 +37,7 @@ class RegisterParams:
 
     max_iterations: int
     convergence: float  # |dx| (m and rad together) below which the iteration stops
+    prior_translation: float  # information of the prediction's translation, in inlier-point equivalents
 
 
 @dataclass(frozen=True)
@@ -50,12 +51,21 @@ class Registration:
     rms: float
 
 
+def _weights(r2: np.ndarray, kernel: float) -> np.ndarray:
+    """Geman-McClure weights ``k^2 / (k + r^2)^2``, scaled by ``k^2`` so a perfect match weighs 1
+    (the scale cancels in the step and the covariance; it gives the prior a unit: inlier points)."""
+    if kernel <= 0:
+        return np.ones(r2.shape)
+    k2 = kernel * kernel
+    return k2 * k2 / (kernel + r2) ** 2
+
+
 def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float, solve: bool = True) -> Tuple[Any, np.ndarray, np.ndarray, float]:
     """Weighted normal equations for the residuals ``src_w - tgt``: ``(dx, H, w, weighted sse)``
     (with ``solve=False``: ``(None, H, g, sse)``)."""
     r = src_w - tgt
     r2 = np.einsum("ij,ij->i", r, r)
-    w = (kernel * kernel) / (kernel + r2) ** 2 if kernel > 0 else np.ones(r2.shape)
+    w = _weights(r2, kernel)
     x, y, z = src_w[:, 0], src_w[:, 1], src_w[:, 2]
     # J rows for residual components (tx ty tz | rx ry rz): d(Ts) = v - [Ts]x w_rot
     H = np.zeros((6, 6))
@@ -88,7 +98,7 @@ def _plane_step(src_w: np.ndarray, tgt: np.ndarray, nrm: np.ndarray, kernel: flo
     Jacobian row ``[n | p x n]`` (``p`` the moved source point)."""
     r = np.einsum("ij,ij->i", src_w - tgt, nrm)
     r2 = r * r
-    w = (kernel * kernel) / (kernel + r2) ** 2 if kernel > 0 else np.ones(r2.shape)
+    w = _weights(r2, kernel)
     J = np.empty((r.size, 6))
     J[:, :3] = nrm
     J[:, 3:] = np.cross(src_w, nrm)
@@ -103,6 +113,8 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
     ``normals`` (one per map point, NaN where the map has no plane) a correspondence on a plane is a
     point-to-plane residual (one row), the others point-to-point (three rows)."""
     T = np.array(initial, dtype=np.float64)
+    P = np.zeros((6, 6))
+    P[:3, :3] = np.eye(3) * params.prior_translation
     H = np.eye(6)
     sse, n_in, it = 0.0, 0, 0
     for it in range(1, params.max_iterations + 1):
@@ -114,7 +126,7 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
             break
         sw, tg = src_w[ok], map_points[idx[ok]]
         if normals is None:
-            dx, H, _, sse = _gn_step(sw, tg, kernel)
+            _, H, g, sse = _gn_step(sw, tg, kernel, solve=False)
         else:
             nr = normals[idx[ok]]
             pl = np.isfinite(nr[:, 0])
@@ -122,7 +134,15 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
             if not pl.all():
                 _, H2, g2, sse2 = _gn_step(sw[~pl], tg[~pl], kernel, solve=False)
                 H, g, sse = H + H2, g + g2, sse + sse2
-            dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
+        if params.prior_translation > 0:
+            # The prediction as a prior on the translation (left perturbation: the pose's offset from
+            # it in the world frame): pins the directions the geometry leaves free (a corridor, a
+            # single wall) instead of letting the matches slide along them.
+            dR = T[:3, :3] @ initial[:3, :3].T
+            g = g.copy()
+            g[:3] += params.prior_translation * (T[:3, 3] - dR @ initial[:3, 3])
+            H = H + P
+        dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
         T = se3.exp(np.r_[dx[3:], dx[:3]]) @ T
         if float(np.linalg.norm(dx)) < params.convergence:
             break

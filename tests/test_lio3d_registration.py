@@ -18,7 +18,7 @@ from drivers.formats.poses3d import read_kitti
 from runtime.pipeline3d import odometry_params
 from runtime.settings.lio import LioSettings
 
-REG = RegisterParams(max_iterations=100, convergence=1e-6)
+REG = RegisterParams(max_iterations=100, convergence=1e-6, prior_translation=0.0)
 
 
 def _room(rng: np.random.Generator, n: int = 60000) -> np.ndarray:
@@ -71,7 +71,7 @@ def test_register_recovers_real_avia_pairs(shared_data: Path) -> None:
         fb = pb[voxel_downsample(pb, 0.5)]
         src = fb[voxel_downsample(fb, 1.5)]
         rel = se3.inv(gt[a]) @ gt[b]
-        r = register(src, m.tree(), m.points, np.eye(4), 2.0, 2.0, RegisterParams(500, 1e-4))
+        r = register(src, m.tree(), m.points, np.eye(4), 2.0, 2.0, RegisterParams(500, 1e-4, 0.0))
         err = se3.inv(rel) @ r.pose
         # One sparse scan against another: a few cm and a few tenths of a degree of the loop-closed
         # reference (which is itself an estimate), from a start up to 10 deg away.

@@ -15,8 +15,9 @@ from drivers.formats.poses3d import read_kitti, read_tum3d
 from runtime.cli import main as cli
 
 N = 30
-#: Recorded on this slice (default [lio]): ATE 0.218 m, 3.45 m of path. The start of the walk is its
-#: hardest part (the carrier turns on the spot with little parallax); the whole sequence is 0.21 m.
+#: Recorded on this slice (default [lio]): ATE 0.223 m, 3.45 m of path. The start of the walk is its
+#: hardest part (the errors of frames 20-36 reach 0.5 m before the map pulls them back, KISS-ICP has them
+#: too); over the whole sequence the ATE is 0.15 m.
 ATE_BOUND_M = 0.30
 
 

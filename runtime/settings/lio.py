@@ -41,6 +41,9 @@ class LioSettings(Section, frozen=True, kw_only=True):
     min_motion: Annotated[float, doc("prediction deviations below this do not update the threshold", "m", ge=0)] = 0.1
     max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame", ge=1, le=1000)] = 500
     convergence: Annotated[float, doc("stop when a step |dx| (m and rad) is below this", gt=0)] = 1e-4
+    prior_translation: Annotated[
+        float, doc("weight of the constant-velocity prediction's translation, in matched-point equivalents "
+                   "(holds the directions a corridor or one wall leaves free); 0 = none", ge=0)] = 0.0
     keyframe_distance: Annotated[
         float, doc("the map takes a frame after this much motion since the last (0 and angle 0: every frame)", "m",
                    ge=0)] = 0.0
