@@ -37,7 +37,7 @@ LATENCY_PATHS = ("scan->odometry", "scan.registered->mapping", "scan->obstacles"
 
 def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", default="maps", help="folder for the session folder (default: ./maps)")
-    p.add_argument("--profile", choices=["handheld", "rover"], default="handheld", help="what to simulate")
+    p.add_argument("--profile", choices=["handheld", "handheld-3d", "rover"], default="handheld", help="what to simulate")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="simulated seconds to run (default: one pass of the scripted motion, at most 90 s)")
     p.add_argument("--speed", type=positive_float, default=1.0, metavar="N",
@@ -280,6 +280,9 @@ def _score(app: Any, result: Dict[str, Any]) -> Dict[str, Any]:
                     for n, t in (st.get("tasks") or {}).items()}
     m = result.get("map") or {}
     session = m.get("path") if isinstance(m, dict) else None
+    if not session and "lio" in app.status_providers:  # handheld-3d: the 3D task saved at shutdown
+        session = app.status_providers["lio"]().get("session") or None
+        out["lio"] = app.status_providers["lio"]()
     out["session_dir"] = session or ""
     if session:
         traj = Path(session) / "trajectory.tum"

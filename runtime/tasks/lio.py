@@ -1,0 +1,180 @@
+"""The 3D odometry task (``[lio] enabled = true``): Mid-360 clouds + its IMU -> 3D trajectory and map.
+
+Subscribes ``cloud`` (PointCloud, per-point times in ``time_offsets`` relative to ``stamp``) with a
+mailbox of one (latest wins: a frame that arrives while the previous one is still being registered
+replaces the waiting one; the replaced frames are counted as ``skipped``) and ``imu.livox``
+(ImuSample, every sample kept in a bounded window). Per processed frame, on a worker thread so the
+event loop (and the safety chain on it) never waits for a registration:
+
+1. the gyro bias and the level start come from the first ``still_samples`` IMU samples (the carrier
+   holds still at start, as with the 2D handheld);
+2. every point is moved to the frame's last point time with the IMU rotation (bias removed) and the
+   last motion's translation (:func:`algos.deskew3d.deskew`); without IMU samples covering the frame,
+   the last motion's rotation rate is used instead;
+3. the frame-to-frame rotation integrated from the gyro replaces the constant-velocity rotation in
+   the prior; :class:`runtime.pipeline3d.Pipeline3D` registers the frame and grows the cloud and the
+   height-band grid.
+
+At shutdown the session is saved (``cloud.pcd``, ``trajectory.tum`` in 3D, ``map.pgm``/``map.yaml``,
+``map.png``, ``session.json``) in a new folder under ``[mapping] maps_dir``; the status section
+``lio`` names it (``scout demo --profile handheld-3d`` scores it against the simulator).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from algos import se3
+from algos.deskew3d import deskew, gravity_start, gyro_orientations, motion_rates
+from drivers.formats import atomic
+from runtime.messages import ImuSample, PointCloud
+from runtime.pipeline3d import Pipeline3D
+from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
+
+if TYPE_CHECKING:  # pragma: no cover
+    from runtime.app import App
+
+log = logging.getLogger("scout.lio")
+
+#: IMU samples held between two processed frames: 4 s at the Mid-360's 200 Hz, far more than a
+#: registration takes (the IMU is drained before each frame), so no sample is lost to a slow frame.
+IMU_DEPTH = 800
+
+
+class LioRunner:
+    """The task's state and its per-frame work (no asyncio here: it runs on a worker thread)."""
+
+    def __init__(self, lio: Any, mapping: Any) -> None:
+        self.lio = lio
+        self.mapping = mapping
+        self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=4000)
+        self.bias: Optional[np.ndarray] = None
+        self.pipe: Optional[Pipeline3D] = None
+        self.prev_ref: Optional[float] = None
+        self.counters: Dict[str, int] = {"frames": 0, "skipped": 0, "deskew_imu": 0, "deskew_cv": 0,
+                                         "waiting_still": 0}
+        self.session: str = ""
+        self.last_cpu_ms = 0.0
+
+    def add_imu(self, m: ImuSample) -> None:
+        self.imu.append((float(m.stamp), np.asarray(m.gyro, dtype=np.float64), np.asarray(m.accel, dtype=np.float64)))
+        if self.bias is None and len(self.imu) >= self.lio.still_samples:
+            g = np.stack([s[1] for s in self.imu])
+            a = np.stack([s[2] for s in self.imu])
+            self.bias = g.mean(axis=0)
+            self.pipe = Pipeline3D(self.lio, self.mapping, initial=gravity_start(a))
+
+    def _imu_window(self, t0: float, t1: float) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        rows = [s for s in self.imu if t0 - 0.01 <= s[0] <= t1 + 0.01]
+        if len(rows) < 2 or rows[0][0] > t0 or rows[-1][0] < t1 - 0.01:
+            return None
+        return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows])
+
+    def process(self, cloud: PointCloud) -> None:
+        """Deskew and register one frame (worker thread)."""
+        if self.pipe is None:
+            if not self.lio.use_imu:
+                self.pipe, self.bias = Pipeline3D(self.lio, self.mapping), np.zeros(3)
+            else:
+                self.counters["waiting_still"] += 1
+                return
+        c0 = time.process_time()
+        xyz = np.asarray(cloud.xyz, dtype=np.float64)
+        ts = float(cloud.stamp) + np.asarray(cloud.time_offsets, dtype=np.float64)
+        t_ref = float(ts.max()) if ts.size else float(cloud.stamp)
+        odo = self.pipe.run.odometry
+        dt_prev = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
+        v, w = motion_rates(odo.delta, dt_prev)
+        win = self._imu_window(float(ts.min()) if ts.size else t_ref, t_ref) if self.lio.use_imu else None
+        imu_rot = None
+        if self.lio.deskew and win is not None:
+            xyz = deskew(xyz, ts, t_ref, v, imu=(win[0], win[1], self.bias))
+            self.counters["deskew_imu"] += 1
+        elif self.lio.deskew:
+            xyz = deskew(xyz, ts, t_ref, v, rotation_rate=w)
+            self.counters["deskew_cv"] += 1
+        if self.prev_ref is not None and self.lio.use_imu:
+            span = self._imu_window(self.prev_ref, t_ref)
+            if span is not None:
+                R = gyro_orientations(span[0], span[1], self.bias)
+                imu_rot = _between(span[0], R, self.prev_ref, t_ref)
+        self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot)
+        self.prev_ref = t_ref
+        self.counters["frames"] += 1
+        self.last_cpu_ms = (time.process_time() - c0) * 1000.0
+
+    def save(self, maps_dir: str) -> str:
+        """Write the session (worker thread); the folder, or "" when nothing was processed."""
+        if self.pipe is None or not self.pipe.run.odometry.poses:
+            return ""
+        folder = atomic.new_session_folder(maps_dir)
+        self.pipe.save(folder, {"kind": "lio", "counters": dict(self.counters)},
+                       self.mapping.occupied_thresh, self.mapping.free_thresh)
+        atomic.point_latest(maps_dir, folder)
+        self.session = str(folder)
+        return self.session
+
+    def snapshot(self) -> Dict[str, Any]:
+        out: Dict[str, Any] = dict(self.counters)
+        out["session"] = self.session
+        out["cpu_ms_last"] = round(self.last_cpu_ms, 2)
+        if self.pipe is not None:
+            out["cpu_ms_median"] = round(self.pipe.cpu_median_ms(), 2)
+            out["map_points"] = len(self.pipe.run.odometry.map)
+            out["cloud_points"] = len(self.pipe.run.cloud)
+        return out
+
+
+def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
+    """The rotation from the orientation at ``ta`` to that at ``tb`` (sample orientations ``R`` at
+    ``t``, nearest samples: the 5 ms sample spacing is below what the registration resolves)."""
+    ia = int(np.argmin(np.abs(t - ta)))
+    ib = int(np.argmin(np.abs(t - tb)))
+    return se3.orthonormalize(np.block([[R[ia].T @ R[ib], np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))[:3, :3]
+
+
+async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: TaskState) -> None:
+    clouds = app.bus.subscribe("cloud", "lio", depth=1, policy="latest")
+    imus = app.bus.subscribe("imu.livox", "lio-imu", depth=IMU_DEPTH, policy="all")
+    loop = asyncio.get_running_loop()
+    try:
+        while True:
+            cloud = await clouds.get()
+            for m in imus.drain():
+                runner.add_imu(m)
+            runner.counters["skipped"] = clouds.dropped
+            t0 = time.perf_counter()
+            await loop.run_in_executor(pool, runner.process, cloud)
+            state.step(time.perf_counter() - t0)
+    finally:
+        clouds.close()
+        imus.close()
+
+
+def build(app: "App") -> List[TaskSpec]:
+    c = app.cfg.lio
+    if not c.enabled:
+        return []
+    runner = LioRunner(c, app.cfg.mapping)
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
+    app.status_providers["lio"] = runner.snapshot
+    app.summary_providers["lio"] = lambda: f"lio {runner.counters['frames']} frames, {runner.counters['skipped']} skipped"
+
+    async def shutdown() -> None:
+        try:
+            path = await asyncio.get_running_loop().run_in_executor(pool, runner.save, app.cfg.mapping.maps_dir)
+            if path:
+                log.info("3D session saved in %s", path)
+        except atomic.MapSaveError as e:
+            log.error("3D session not saved: %s", e)
+        finally:
+            pool.shutdown(wait=False)
+
+    return [TaskSpec("lio", lambda st: _run(app, runner, pool, st), order=ORDER_ALGO, on_shutdown=shutdown)]
