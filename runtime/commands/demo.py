@@ -283,6 +283,7 @@ def _score(app: Any, result: Dict[str, Any]) -> Dict[str, Any]:
     if not session and "lio" in app.status_providers:  # handheld-3d: the 3D task saved at shutdown
         session = app.status_providers["lio"]().get("session") or None
         out["lio"] = app.status_providers["lio"]()
+        out["drops_explained"] = {"cloud->lio": "latest wins: frames that arrive while one registers are skipped"}
     out["session_dir"] = session or ""
     if session:
         traj = Path(session) / "trajectory.tum"
