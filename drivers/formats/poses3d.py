@@ -22,8 +22,9 @@ import numpy as np
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-def _rows(path: PathLike, width: Tuple[int, ...], what: str) -> np.ndarray:
-    """Numeric rows of a whitespace text file (``#`` comments and blank lines skipped)."""
+def read_rows(path: PathLike, width: Tuple[int, ...], what: str) -> np.ndarray:
+    """Numeric rows of a whitespace text file (``#`` comments and blank lines skipped), each with one
+    of ``width`` fields; ValueError names the file, line and problem (``what`` names a line)."""
     rows: List[List[float]] = []
     with open(path, "r", encoding="utf-8", errors="replace") as f:
         for n, line in enumerate(f, 1):
@@ -88,20 +89,20 @@ def _stack(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def read_tum3d(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
     """Stamps ``(N,)`` and poses ``(N, 4, 4)`` of a TUM file."""
-    a = _rows(path, (8,), "TUM")
+    a = read_rows(path, (8,), "TUM")
     return a[:, 0], _stack(_quat_to_R(a[:, 4:8]) if a.shape[0] else np.zeros((0, 3, 3)), a[:, 1:4])
 
 
 def read_kitti(path: PathLike) -> np.ndarray:
     """Poses ``(N, 4, 4)`` of a KITTI 3x4 file."""
-    a = _rows(path, (12,), "KITTI pose")
+    a = read_rows(path, (12,), "KITTI pose")
     m = a.reshape(-1, 3, 4)
     return _stack(m[:, :, :3], m[:, :, 3])
 
 
 def read_times(path: PathLike) -> np.ndarray:
     """One time a line (s), as KITTI's ``times.txt`` (first column used)."""
-    a = _rows(path, (1, 2), "times")
+    a = read_rows(path, (1, 2), "times")
     return a[:, 0].copy()
 
 
@@ -136,4 +137,4 @@ def encode_kitti(poses: np.ndarray) -> bytes:
     return buf.getvalue().encode()
 
 
-__all__ = ["encode_kitti", "encode_tum3d", "is_kitti", "read_kitti", "read_times", "read_tum3d"]
+__all__ = ["encode_kitti", "encode_tum3d", "is_kitti", "read_kitti", "read_rows", "read_times", "read_tum3d"]

@@ -26,7 +26,7 @@ import numpy as np
 
 from algos.metrics import Relations, ate, relation_metric, rpe
 from algos.metrics3d import evaluate
-from drivers.formats.poses3d import is_kitti, read_kitti, read_times, read_tum3d
+from drivers.formats.poses3d import is_kitti, read_kitti, read_rows, read_times, read_tum3d
 from runtime.commands.common import positive_float
 
 NAME = "eval"
@@ -36,23 +36,7 @@ DESCRIPTION = __doc__.split("\n\n", 1)[1].strip() if __doc__ else HELP
 
 def load_relations(path: str) -> Relations:
     """Read a relations file (``t1 t2 x y z roll pitch yaw``; ``#`` comments, blank lines allowed)."""
-    rows = []
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        for n, line in enumerate(f, 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.split()
-            if len(parts) != 8:
-                raise ValueError(f"{path}:{n}: a relation has 8 fields (t1 t2 x y z roll pitch yaw), got {len(parts)}")
-            try:
-                vals = [float(v) for v in parts]
-            except ValueError:
-                raise ValueError(f"{path}:{n}: not a number in {s[:60]!r}") from None
-            if not all(math.isfinite(v) for v in vals):
-                raise ValueError(f"{path}:{n}: non-finite value")
-            rows.append(vals)
-    a = np.array(rows, dtype=np.float64).reshape(-1, 8)
+    a = read_rows(path, (8,), "relation (t1 t2 x y z roll pitch yaw)")
     return Relations(a[:, 0], a[:, 1], a[:, [2, 3, 7]])
 
 
