@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional, Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -60,9 +60,9 @@ def _weights(r2: np.ndarray, kernel: float) -> np.ndarray:
     return k2 * k2 / (kernel + r2) ** 2
 
 
-def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float, solve: bool = True) -> Tuple[Any, np.ndarray, np.ndarray, float]:
-    """Weighted normal equations for the residuals ``src_w - tgt``: ``(dx, H, w, weighted sse)``
-    (with ``solve=False``: ``(None, H, g, sse)``)."""
+def _point_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.ndarray, np.ndarray, float]:
+    """Weighted normal equations of point-to-point residuals ``src_w - tgt``: ``(H, g, sse)``
+    (Jacobian ``[I3 | -[p]x]``, summed in closed form rather than through an (N, 3, 6) array)."""
     r = src_w - tgt
     r2 = np.einsum("ij,ij->i", r, r)
     w = _weights(r2, kernel)
@@ -87,10 +87,7 @@ def _gn_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float, solve: bool = Tr
     g[:3] = (w[:, None] * r).sum(axis=0)
     # rotation part of J^T r: (-[p]x)^T r = [p]x r = p x r
     g[3:] = (w[:, None] * np.cross(src_w, r)).sum(axis=0)
-    if not solve:
-        return None, H, g, float(np.sum(w * r2))
-    dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
-    return dx, H, w, float(np.sum(w * r2))
+    return H, g, float(np.sum(w * r2))
 
 
 def _plane_step(src_w: np.ndarray, tgt: np.ndarray, nrm: np.ndarray, kernel: float) -> Tuple[np.ndarray, np.ndarray, float]:
@@ -126,13 +123,13 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
             break
         sw, tg = src_w[ok], map_points[idx[ok]]
         if normals is None:
-            _, H, g, sse = _gn_step(sw, tg, kernel, solve=False)
+            H, g, sse = _point_step(sw, tg, kernel)
         else:
             nr = normals[idx[ok]]
             pl = np.isfinite(nr[:, 0])
             H, g, sse = _plane_step(sw[pl], tg[pl], nr[pl], kernel)
             if not pl.all():
-                _, H2, g2, sse2 = _gn_step(sw[~pl], tg[~pl], kernel, solve=False)
+                H2, g2, sse2 = _point_step(sw[~pl], tg[~pl], kernel)
                 H, g, sse = H + H2, g + g2, sse + sse2
         if params.prior_translation > 0:
             # The prediction as a prior on the translation (left perturbation: the pose's offset from

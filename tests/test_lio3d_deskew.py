@@ -4,7 +4,6 @@ and the gravity-aligned start."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from algos import se3
 from algos.deskew3d import deskew, gravity_start, gyro_orientations, motion_rates, so3_exp_many

@@ -134,3 +134,17 @@ def test_odometry_follows_a_synthetic_walk() -> None:
         assert f.keyframe
     st, P = odo.trajectory()
     assert ate3d(st, P, np.arange(n, dtype=float), truth)["rmse"] < 0.05
+
+
+def test_keyframes_only_grow_the_map_after_enough_motion() -> None:
+    rng = np.random.default_rng(4)
+    world = _room(rng, 100000)
+    odo = Odometry3D(odometry_params(LioSettings(), voxel_size=0.5, keyframe_distance=0.5, keyframe_angle=1.0))
+    keys = []
+    for i in range(10):  # 0.2 m per frame: a keyframe every third frame
+        T = _pose([0, 0, 0], [0.2 * i, 0, 1.5])
+        f = odo.process(se3.transform(se3.inv(T), world[rng.choice(len(world), 5000, replace=False)]), float(i))
+        keys.append(f.keyframe)
+        assert f.frame_world.shape[0] == (f.frame_index.size if f.keyframe else 0)
+    assert keys == [True, False, False, True, False, False, True, False, False, True]
+    assert odo.keyframes == 4
