@@ -26,6 +26,7 @@ import numpy as np
 from algos.grid import OccupancyGrid
 from algos.odometry3d import Frame3D, Odometry3D, Odometry3DParams
 from algos.voxelmap import VoxelCloud
+from drivers.formats.atomic import TRAJECTORY
 from drivers.formats.pcd import encode_pcd, load_xyz
 from drivers.formats.poses3d import encode_tum3d, read_times
 from runtime.mapsave import SaveResult, save_session
@@ -109,7 +110,7 @@ class Pipeline3D:
         planar = np.column_stack([st, P[:, 0, 3], P[:, 1, 3], np.arctan2(P[:, 1, 0], P[:, 0, 0])]) if st.size \
             else np.zeros((0, 4))
         c = self.run.cloud
-        extra = {CLOUD_PCD: encode_pcd(c.points, c.intensity), "trajectory.tum": encode_tum3d(st, P)}
+        extra = {CLOUD_PCD: encode_pcd(c.points, c.intensity), TRAJECTORY: encode_tum3d(st, P)}
         info = dict(meta or {})
         info["lio"] = {"frames": self.run.counters["frames"], "keyframes": self.run.counters["keyframes"],
                        "cloud_points": len(c), "cloud_voxel_m": c.voxel, "cpu_ms_median": self.cpu_median_ms()}

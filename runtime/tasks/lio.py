@@ -137,7 +137,9 @@ def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
     ``t``, nearest samples: the 5 ms sample spacing is below what the registration resolves)."""
     ia = int(np.argmin(np.abs(t - ta)))
     ib = int(np.argmin(np.abs(t - tb)))
-    return se3.orthonormalize(np.block([[R[ia].T @ R[ib], np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))[:3, :3]
+    T = np.eye(4)
+    T[:3, :3] = R[ia].T @ R[ib]
+    return se3.orthonormalize(T)[:3, :3]
 
 
 async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: TaskState) -> None:
