@@ -24,11 +24,14 @@ from algos.imu import ImuFilterParams
 from algos.obstacles import Hysteresis, ObstacleParams
 from algos.loops import LoopParams
 from algos.odometry import OdometryParams
+from algos.odometry3d import Odometry3DParams
 from runtime.pipeline2d import icp_params, odometry_params
+from runtime.pipeline3d import odometry_params as lio_odometry_params
 from runtime.settings.convert import to_params
 from runtime.settings.decision import DecisionSettings
 from runtime.settings.imu import ImuSettings
 from runtime.settings.mapping import MappingSettings
+from runtime.settings.lio import LioSettings
 from runtime.settings.obstacles import ObstacleSettings
 from runtime.settings.odometry import IcpSettings, OdometrySettings
 from runtime.settings.slam import SlamSettings
@@ -183,6 +186,14 @@ PAIRS = [
         caller={k: "[odometry]'s keyframe-table settings" for k in
                 ("max_segment_length", "normal_window", "max_flatness", "segment_range_factor")},
         settings_only={"enabled": "builds the back end"},
+    ),
+    Pair(
+        LioSettings,
+        Odometry3DParams,
+        lio_odometry_params,
+        settings_only={**{k: "runtime.pipeline3d outputs (cloud.pcd, the height-band grid)" for k in (
+            "cloud_voxel", "cloud_max_points", "grid_z_min", "grid_z_max")},
+            **{k: "the live task (runtime/tasks/lio.py)" for k in ("enabled", "use_imu", "deskew", "still_samples")}},
     ),
 ]
 
