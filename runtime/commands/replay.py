@@ -43,6 +43,7 @@ from runtime import bagsource
 from runtime import config as config_mod
 from runtime.commands.common import Progress
 from runtime.extras import MissingExtra
+from runtime.replay_inputs import FORMATS, LIVE_FORMATS, BagSource, detect
 from runtime.settings.sections import ScoutConfig
 
 NAME = "replay"
@@ -57,130 +58,6 @@ DESCRIPTION = (
     "CustomMsg and Imu onto the cloud/imu.livox topics; extra scout[ros]). Writes DIR/<name>-<time>/ with trajectory.tum, session.json (and the map "
     "files when mapping is enabled) and prints that folder."
 )
-
-
-class InputFormat:
-    """A replayable input format. Subclass and :func:`register_format` to add one."""
-
-    name = ""
-    description = ""
-
-    def sniff(self, path: Path) -> bool:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def open(self, path: Path, cfg: ScoutConfig) -> Any:  # pragma: no cover - interface
-        """An iterable of items with ``.scan`` (LaserScan in base_link) and ``.odom_pose``, with
-        ``info() -> dict`` for session.json and optionally ``fraction() -> float`` for progress."""
-        raise NotImplementedError
-
-
-class CarmenFormat(InputFormat):
-    name = "carmen"
-    description = "CARMEN log (.clf/.log; plain, .bz2, .gz)"
-
-    def sniff(self, path: Path) -> bool:
-        from drivers.formats.carmen import sniff
-
-        return sniff(path)
-
-    def open(self, path: Path, cfg: ScoutConfig) -> Any:
-        from drivers.formats.carmen_replay import CarmenReplay
-
-        c = cfg.odometry.carmen
-        src = CarmenReplay(
-            path,
-            flaser_step=c.flaser_step,
-            offset=c.laser_offset or None,
-            tolerance=c.max_range_tolerance,
-            scan_time=c.scan_time,
-        )
-        return _CarmenSource(src)
-
-
-class _CarmenSource:
-    def __init__(self, src: Any) -> None:
-        self.src = src
-
-    def __iter__(self) -> Any:
-        return iter(self.src)
-
-    def fraction(self) -> float:
-        return float(self.src.fraction())
-
-    def info(self) -> Dict[str, Any]:
-        s = self.src
-        return {
-            "laser_kind": s.laser_kind,
-            "laser_offset": list(s.offset) if s.offset is not None else None,
-            "laser_offset_source": s.offset_source,
-            "flaser_step": s.parser.flaser_step,
-            "other_lasers": dict(s.other_lasers),
-            "parser": s.parser.stats.as_dict(),
-            "first_stamp": s.first_stamp,
-            "last_stamp": s.last_stamp,
-        }
-
-    @property
-    def laser_offset(self) -> Any:
-        return self.src.offset
-
-
-class RosbagFormat(InputFormat):
-    name = "rosbag"
-    description = "ROS bag (ROS 1 .bag, ROS 2 .db3/.mcap file or bag folder; needs scout[ros])"
-
-    def sniff(self, path: Path) -> bool:
-        return bagsource.sniff(path) is not None
-
-    def open(self, path: Path, cfg: ScoutConfig) -> Any:
-        """A :class:`_BagSource`; 3D bags (no scan topic) are replayed by :func:`_replay_bag_live`."""
-        return _BagSource(bagsource.BagInput(path, cfg.rosbag))
-
-
-class _BagSource:
-    def __init__(self, bag: Any) -> None:
-        self.bag = bag
-
-    def __iter__(self) -> Any:
-        return self.bag.scan_items()
-
-    def fraction(self) -> float:
-        return float(self.bag.fraction())
-
-    def info(self) -> Dict[str, Any]:
-        return self.bag.info()
-
-    @property
-    def laser_offset(self) -> Any:
-        return self.bag.laser_offset
-
-
-FORMATS: List[InputFormat] = [CarmenFormat(), RosbagFormat()]
-#: Inputs replayed through the live App (runtime.replay_live) rather than an InputFormat.
-LIVE_FORMATS = ("scoutrec", "pcap")
-
-
-def register_format(fmt: InputFormat) -> None:
-    """Add an input format (tried after the ones already registered)."""
-    if any(f.name == fmt.name for f in FORMATS):
-        raise ValueError(f"input format {fmt.name!r} registered twice")
-    FORMATS.append(fmt)
-
-
-def detect(path: Path, name: Optional[str] = None) -> Optional[InputFormat]:
-    """The format named ``name``, or the first whose ``sniff`` accepts the file."""
-    if name and name != "auto":
-        for f in FORMATS:
-            if f.name == name:
-                return f
-        return None
-    for f in FORMATS:
-        try:
-            if f.sniff(path):
-                return f
-        except OSError:
-            continue
-    return None
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -302,9 +179,8 @@ def _detail(stamps: List[float], t_start: float) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from drivers.formats import atomic, tum
-    from runtime import mapsave
-
+    """Pick the path by the input (a PCD folder, a recording or pcap, a 2D log or bag), run it, write
+    the run folder; the exit status says whether it worked."""
     path = Path(args.input)
     if path.is_dir() and bagsource.sniff(path) != "dir":  # a ROS 2 bag folder has metadata.yaml
         return _replay_scan_folder(args, path)
@@ -318,13 +194,24 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "topics", None):
         cfg = msgspec.structs.replace(cfg, rosbag=msgspec.structs.replace(
             cfg.rosbag, topics=[t.strip() for t in args.topics.split(",") if t.strip()]))
+    opened = _open_source(args, path, cfg)
+    if isinstance(opened, int):
+        return opened
+    fmt, source = opened
+    if isinstance(source, BagSource) and source.bag.mode != "2d":
+        return _replay_bag_live(args, path, source.bag, cfg)
+    return _replay_2d(args, path, cfg, fmt, source)
+
+
+def _open_source(args: argparse.Namespace, path: Path, cfg: ScoutConfig) -> Any:
+    """``(format, source)`` for a 2D input, or the exit status with the reason said on stderr."""
     fmt = detect(path, args.format)
     if fmt is None:
         known = "; ".join(f"{f.name}: {f.description}" for f in FORMATS)
         print(f"scout replay: {path}: not a recording format Scout can replay (known: {known})", file=sys.stderr)
         return 2
     try:
-        source = fmt.open(path, cfg)
+        return fmt, fmt.open(path, cfg)
     except MissingExtra as e:
         print(f"scout replay: {e}", file=sys.stderr)
         return 2
@@ -334,8 +221,10 @@ def main(args: argparse.Namespace) -> int:
     except Exception as e:  # noqa: BLE001 - rosbags' reader errors (not a bag, bad index) have no common base
         print(f"scout replay: {path}: cannot read: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    if isinstance(source, _BagSource) and source.bag.mode != "2d":
-        return _replay_bag_live(args, path, source.bag, cfg)
+
+
+def _replay_2d(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any, source: Any) -> int:
+    """Scans (+ prior) through the 2D pipeline, the mapper and the back end when configured."""
     mapper = None
     if cfg.mapping.enabled:
         from runtime.tasks.mapping.builder import OfflineMapper
@@ -362,10 +251,21 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, EOFError) as e:  # unreadable / truncated compressed stream
         print(f"scout replay: {path}: read error: {e}", file=sys.stderr)
         return 1
-    st, P = res["stamps"], res["poses"]
-    if st.size == 0:
+    if res["stamps"].size == 0:
         print(f"scout replay: {path}: no laser records found", file=sys.stderr)
         return 1
+    res["map_integrate_s"] = map_time[0]
+    return _write_run(args, path, cfg, fmt, source, res, mapper, backend)
+
+
+def _write_run(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any, source: Any,
+               res: Dict[str, Any], mapper: Any, backend: Any) -> int:
+    """The run folder: trajectory.tum (+ odometry.tum with the back end), the map files and
+    session.json in one atomic commit; then the summary lines and the folder on stdout."""
+    from drivers.formats import atomic, tum
+    from runtime import mapsave
+
+    st, P = res["stamps"], res["poses"]
     info = source.info() if hasattr(source, "info") else {}
     frame = cfg.odometry.carmen.trajectory_frame
     off = getattr(source, "laser_offset", None)
@@ -382,15 +282,42 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, atomic.MapSaveError) as e:
         print(f"scout replay: cannot write the output: {e}", file=sys.stderr)
         return 1
-    pipe = res["pipeline"]
-    elapsed = res["elapsed_s"]
-    duration = res["log_duration_s"]
-    session = {
+    session = _session_doc(args, path, cfg, fmt, info, res, slam_info)
+    session["timings"]["write_s"] = round(time.perf_counter() - t_write, 4)
+    try:
+        if mapper is not None:
+            # One atomic commit of the whole folder: map.pgm/.yaml/.png, trajectory.tum, session.json.
+            t_map = time.perf_counter()
+            session["timings"]["map_integrate_s"] = round(res["map_integrate_s"], 4)
+            mapsave.save_session(
+                folder, mapper.grid, traj, _finite(session),
+                occupied_thresh=cfg.mapping.occupied_thresh, free_thresh=cfg.mapping.free_thresh,
+                png=cfg.mapping.save_png, png_level=cfg.mapping.png_compression,
+                mcap_max_bytes=cfg.mapping.mcap_max_bytes if cfg.mapping.mcap else 0,
+            )
+            session["timings"]["map_save_s"] = round(time.perf_counter() - t_map, 4)
+        else:
+            atomic.atomic_write(folder / "session.json", (json.dumps(_finite(session), indent=2) + "\n").encode())
+    except (OSError, atomic.MapSaveError) as e:
+        print(f"scout replay: cannot write the session files: {e}", file=sys.stderr)
+        return 1
+    _print_summary(res, info, slam_info)
+    print(folder)
+    return 0
+
+
+def _session_doc(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any, info: Dict[str, Any],
+                 res: Dict[str, Any], slam_info: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+    """session.json of a 2D replay (the map saver adds the map's own section)."""
+    from runtime import mapsave
+
+    pipe, elapsed, duration = res["pipeline"], res["elapsed_s"], res["log_duration_s"]
+    return {
         "input": str(path.resolve()),
         "format": fmt.name,
         "input_info": info,
-        "trajectory_frame": frame,
-        "poses": int(st.size),
+        "trajectory_frame": cfg.odometry.carmen.trajectory_frame,
+        "poses": int(res["stamps"].size),
         "log_duration_s": round(duration, 3),
         "elapsed_s": round(elapsed, 3),
         "speed_x": round(duration / elapsed, 2) if elapsed > 0 else None,
@@ -406,26 +333,11 @@ def main(args: argparse.Namespace) -> int:
         "versions": mapsave.versions(),
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
     }
-    session["timings"]["write_s"] = round(time.perf_counter() - t_write, 4)
-    try:
-        if mapper is not None:
-            # One atomic commit of the whole folder: map.pgm/.yaml/.png, trajectory.tum, session.json.
-            t_map = time.perf_counter()
-            session["timings"]["map_integrate_s"] = round(map_time[0], 4)
-            saved = mapsave.save_session(
-                folder, mapper.grid, traj, _finite(session),
-                occupied_thresh=cfg.mapping.occupied_thresh, free_thresh=cfg.mapping.free_thresh,
-                png=cfg.mapping.save_png, png_level=cfg.mapping.png_compression,
-                mcap_max_bytes=cfg.mapping.mcap_max_bytes if cfg.mapping.mcap else 0,
-            )
-            session["timings"]["map_save_s"] = round(time.perf_counter() - t_map, 4)
-            del saved
-        else:
-            atomic.atomic_write(folder / "session.json", (json.dumps(_finite(session), indent=2) + "\n").encode())
-    except (OSError, atomic.MapSaveError) as e:
-        print(f"scout replay: cannot write the session files: {e}", file=sys.stderr)
-        return 1
-    od = pipe.odometry.counters
+
+
+def _print_summary(res: Dict[str, Any], info: Dict[str, Any], slam_info: Optional[Dict[str, Any]]) -> None:
+    st, elapsed, duration = res["stamps"], res["elapsed_s"], res["log_duration_s"]
+    od = res["pipeline"].odometry.counters
     print(
         f"scout replay: {st.size} poses over {duration:.1f} s of log in {elapsed:.2f} s "
         f"(x{duration / elapsed if elapsed > 0 else float('inf'):.1f}); matched {od.get('matched', 0)}, "
@@ -438,8 +350,6 @@ def main(args: argparse.Namespace) -> int:
         print(f"scout replay: slam: {c['nodes']} nodes, loops tried {c['loops_tried']}, accepted "
               f"{c['loops_accepted']}, rejected {c['loops_rejected']}; solves {c['optimizations']} "
               f"(max {slam_info['solve_s_max']:.3f} s)", file=sys.stderr)
-    print(folder)
-    return 0
 
 
 def _in_frame(P: np.ndarray, frame: str, off: Any) -> np.ndarray:
