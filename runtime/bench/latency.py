@@ -61,6 +61,7 @@ from runtime.bench._common import (
     summary_ms,
     verdict,
 )
+from runtime.bench._viewer import MODES as VIEWER_MODES
 from runtime.commands.common import nonneg_float, positive_float
 
 NAME = "latency"
@@ -87,6 +88,14 @@ def add_args(p: argparse.ArgumentParser) -> None:
         choices=("process", "inprocess"),
         help="process: the device twins in a child process, the runtime with the real drivers (as on the "
         "robot; default); inprocess: the demo's emulator device types on the runtime's own loop (pessimistic)",
+    )
+    p.add_argument(
+        "--viewer",
+        default="none",
+        choices=("none",) + VIEWER_MODES,
+        help="serve the live view ([viz] foxglove on 127.0.0.1, a free port) with a Foxglove client in its own "
+        "process subscribed to every channel for the whole run: reading (it reads everything) or stalled (it "
+        "subscribes, then stops reading: the server's backlog bound protects the loop); needs scout[foxglove]",
     )
 
 
@@ -133,9 +142,16 @@ class RoverRig:
         seed: int = 0,
         twins: str = "process",
         halts: int = 0,
+        viewer: str = "none",
     ) -> None:
         if twins not in ("process", "inprocess"):
             raise ValueError(f"twins: {twins!r} (process or inprocess)")
+        if viewer not in ("none",) + VIEWER_MODES:
+            raise ValueError(f"viewer: {viewer!r} (none, {', '.join(VIEWER_MODES)})")
+        #: "none", or a Foxglove client of the live view for the whole run (:mod:`runtime.bench._viewer`)
+        self.viewer_mode = viewer
+        self.viewer: Any = None
+        self.viewer_stats: Dict[str, Any] = {}
         self.tmp = tmp
         self.twins_mode = twins
         self.mid360 = mid360
@@ -287,6 +303,32 @@ class RoverRig:
             await asyncio.sleep(0.01)
         raise RuntimeError("the motor link never started")
 
+    async def _start_viewer(self, timeout: float) -> None:
+        """The live view's port once its server listens, then the viewer process against it."""
+        from runtime.bench._viewer import Viewer
+
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.app.status_providers.get("viz")
+            port = st()["port"] if st is not None else 0
+            if port:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the live view did not start within {timeout:.0f} s (the log says why)")
+            await asyncio.sleep(0.05)
+        self.viewer = await Viewer.spawn(port, self.viewer_mode, str(self.tmp), host=self.cfg.viz.host)
+
+    async def viewer_served(self, topics: Tuple[str, ...], timeout: float) -> Dict[str, int]:
+        """Wait until the viewer has received at least one message on each of ``topics``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            got = self.viewer.received()
+            if all(got.get(t, 0) > 0 for t in topics):
+                return got
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the viewer got nothing on some of {topics} within {timeout:.0f} s: {got}")
+            await asyncio.sleep(0.1)
+
     def appearances(self) -> Optional[int]:
         """Pop-up obstacles so far (in-process twins only; the twins process reports it at the end)."""
         return getattr(self.sc.world, "appearances", None) if self.sc is not None else None
@@ -318,6 +360,8 @@ class RoverRig:
     async def _run(self, body: Callable[["RoverRig"], Awaitable[None]]) -> int:
         from runtime.app import App
 
+        if self.viewer_mode != "none":
+            self.cfg = with_live_view(self.cfg)
         self.app = app = App(self.cfg)
         if self.sc is not None:
             app.sim = self.sc
@@ -331,6 +375,8 @@ class RoverRig:
                 self._drive_sub = app.bus.subscribe("drive", "bench-latency", depth=1024, policy="all")
                 await self._wait_connected(30.0)
                 self.connected_at = time.monotonic()
+                if self.viewer_mode != "none":
+                    await self._start_viewer(30.0)
                 if self.mapping and "map.start" in app.control.handlers:
                     await app.control.call("map.start", {})
                 self._tasks = [asyncio.ensure_future(self.lag.run()), asyncio.ensure_future(self._sample_queues())]
@@ -341,6 +387,8 @@ class RoverRig:
                 for t in self._tasks:
                     t.cancel()
                 await asyncio.gather(*self._tasks, return_exceptions=True)
+                if self.viewer is not None:
+                    self.viewer_stats = await self.viewer.stop()
                 if self.mapping and "map.discard" in app.control.handlers:
                     try:
                         await app.control.call("map.discard", {})
@@ -374,6 +422,13 @@ class RoverRig:
         }
 
 
+def with_live_view(cfg: Any) -> Any:
+    """``cfg`` with the live view on (``[viz] foxglove``), on 127.0.0.1 and any free port."""
+    import msgspec
+
+    return msgspec.structs.replace(cfg, viz=msgspec.structs.replace(cfg.viz, foxglove=True, host="127.0.0.1", port=0))
+
+
 def event_summary(events: List[ChainEvent]) -> Dict[str, Any]:
     """``chain``: commands decided on their scan's arrival (the budgeted figure), split into STOPs and
     moves; ``ramp_deferred``: commands that changed only at the decision's next ramp tick (by design,
@@ -387,7 +442,16 @@ def event_summary(events: List[ChainEvent]) -> Dict[str, Any]:
     }
 
 
+#: what a reading viewer must have received before the measured window opens (the Lakibeam's chain)
+SERVED_TOPICS = ("/scan", "/drive")
+
+
 async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
+    viewer = getattr(args, "viewer", "none")
+    if viewer != "none":
+        from runtime.bench import _viewer
+
+        _viewer.require()  # the one line naming the extra, before anything starts
     rig = RoverRig(
         tmp,
         mid360=not getattr(args, "no_mid360", False),
@@ -396,6 +460,7 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         period=getattr(args, "period", 1.2),
         on=getattr(args, "on", 0.6),
         twins=getattr(args, "twins", "process"),
+        viewer=viewer,
     )
     seconds = float(getattr(args, "seconds", 60.0))
     warmup = float(getattr(args, "warmup", 5.0))
@@ -403,6 +468,9 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
 
     async def body(r: RoverRig) -> None:
         await asyncio.sleep(warmup)
+        if r.viewer is not None and r.viewer.mode == "reading":
+            await r.viewer_served(SERVED_TOPICS, 30.0)  # measure with a viewer that is being served
+        seen0 = r.viewer.received() if r.viewer is not None else {}
         r.take_events()
         r.lag.take()
         r.take_queues()
@@ -426,6 +494,10 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         out["unmatched_writes"] = r.unmatched
         out["rss_mb"] = round(proc_memory().get("rss_mb", math.nan), 1)
         out["in_service"] = r.in_service()
+        if r.viewer is not None:
+            seen1 = r.viewer.received()
+            out["viewer_received_in_window"] = {t: n - seen0.get(t, 0) for t, n in sorted(seen1.items())}
+            out["live_view"] = r.app.status().get("viz")
 
     rc = await rig.run(body)
     if rig.problems:
@@ -450,10 +522,30 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         },
     }
     res.update(out)
+    res["viewer"] = viewer_figures(viewer, rig, out)
     if rig.twins_stats:
         res["twins_counters"] = rig.twins_stats
     res["machine"] = machine()
     return res
+
+
+def viewer_figures(mode: str, rig: RoverRig, out: Dict[str, Any]) -> Dict[str, Any]:
+    """The viewer's side of the run: its mode, what it received in the window and in all, and the
+    live view's own counters (sent = handed to the server; the server drops for a stalled client)."""
+    if mode == "none":
+        return {"mode": "none"}
+    st = rig.viewer_stats
+    win = out.get("viewer_received_in_window") or {}
+    return {
+        "mode": mode,
+        "process": "a child process (runtime.bench._viewer), so its parsing does not hold this loop's GIL",
+        "received_in_window": win,
+        "received_in_window_total": sum(win.values()),
+        "received_total": st.get("received"),
+        "bytes_total": st.get("bytes"),
+        "closed": st.get("closed"),
+        "live_view": out.get("live_view"),
+    }
 
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
@@ -466,7 +558,13 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
-    return [
+    """The two budgets, judged the same with or without a viewer; the viewer's rows are figures (INFO)."""
+    v = fig.get("viewer") or {"mode": "none"}
+    rows = [check("viewer (Foxglove client of the live view)", v["mode"])]
+    if v["mode"] != "none":
+        rows.append(check("messages received by the viewer (measured window)", v.get("received_in_window_total"),
+                          "messages"))
+    return rows + [
         check("last packet -> drive command on the pty, p99", fig.get("latency_p99_ms"), "ms", limit=LATENCY_BUDGET_MS),
         check("loop stall p99", fig.get("stall_p99_ms"), "ms", limit=STALL_BUDGET_MS),
     ]
