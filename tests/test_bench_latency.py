@@ -6,14 +6,18 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
 
 from runtime.bench import _common as common
 from runtime.bench import latency
 from runtime.emulators.livox.geometry import IMU_PERIOD_NS, PACKET_PERIOD_NS
 from runtime.emulators.livox.state import EmulatorOptions
+from runtime.tasks.viz import TOPICS
 from tests.conftest import run_async
 
 
@@ -83,3 +87,32 @@ def test_short_live_run_times_the_chain(tmp_path: Path) -> None:
     assert due_s > 3.0 and mid["point_packets"] > 2000
     assert mid["point_packets"] + mid["backlog_skipped"] >= due_s / (PACKET_PERIOD_NS * 1e-9)
     assert tw["popup_appearances"] >= 4
+
+
+def test_short_run_with_a_viewer_has_the_viewer_rows(tmp_path: Path) -> None:
+    """--viewer reading: the bench opens its window only once the viewer (its own process) has received
+    /scan and /drive (a condition it waits for, with a deadline), and reports the viewer's rows."""
+    pytest.importorskip("foxglove")
+    pytest.importorskip("websockets")
+    args = argparse.Namespace(seconds=2.0, warmup=0.5, period=1.0, on=0.5, no_mid360=True, no_mapping=False,
+                              loop="auto", twins="process", viewer="reading")
+    res = run_async(latency.measure(tmp_path, args))
+    v = res["viewer"]
+    print("latency bench with a viewer (short):", res["latency_ms"]["chain"], res["loop_stall_ms"], v)
+    assert res["exit_code"] == 0 and v["mode"] == "reading" and v["closed"] is None
+    assert v["received_total"]["/scan"] >= 1 and v["received_total"]["/drive"] >= 1
+    assert set(v["received_total"]) == set(TOPICS)  # subscribed to every advertised channel
+    assert v["live_view"]["port"] > 0 and v["live_view"]["host"] == "127.0.0.1"
+    rows = {c["figure"]: c for c in latency.checks(res)}
+    assert rows["viewer (Foxglove client of the live view)"]["value"] == "reading"
+    assert rows["messages received by the viewer (measured window)"]["verdict"] == common.INFO
+    assert rows["loop stall p99"]["verdict"] in (common.PASS, common.FAIL)
+    assert rows["last packet -> drive command on the pty, p99"]["budget"] == "<= 20 ms"
+
+
+def test_viewer_without_the_extra_is_one_line(tmp_path: Path, monkeypatch: Any) -> None:
+    monkeypatch.setitem(sys.modules, "foxglove", None)
+    args = argparse.Namespace(seconds=1.0, warmup=0.0, viewer="stalled")
+    env = common.run_bench(latency, args)
+    assert env["verdict"] == common.ERROR
+    assert "\n" not in env["error"] and "pip install 'scout[foxglove]'" in env["error"]

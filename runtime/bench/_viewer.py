@@ -96,7 +96,7 @@ async def _client(url: str, mode: str, counts: _Counts, settle: float) -> None:
     # no keepalive pings: a stalled client would never see the pong and close on its own; a small
     # receive queue, so that a client which stops reading stops reading its socket too
     async with websockets.connect(url, subprotocols=list(SUBPROTOCOLS), max_size=None, compression=None,
-                                  ping_interval=None, proxy=None, max_queue=4) as ws:
+                                  ping_interval=None, proxy=None, max_queue=4, close_timeout=1.0) as ws:
         loop = asyncio.get_running_loop()
         until: Optional[float] = None
 
