@@ -34,7 +34,7 @@ from drivers.formats.atomic import (
     content_parts,
     save_error,
 )
-from drivers.formats.foxglove_schemas import SESSION_MCAP, session_mcap
+from drivers.formats.foxglove_schemas import SESSION_MCAP, SessionExtras, session_mcap
 from drivers.formats.nav2map import PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN, encode_map_yaml, pgm_parts
 from drivers.formats.png import encode_png
 from drivers.formats.preview import PREVIEW_PALETTE, preview_indices, render_preview
@@ -168,6 +168,7 @@ def save_session(
     png_level: int = 1,
     mcap_max_bytes: int = 0,
     extra_files: Optional[Mapping[str, Content]] = None,
+    mcap_extras: Optional[SessionExtras] = None,
 ) -> SaveResult:
     """Write a whole session folder (map.pgm, map.yaml, map.png, trajectory.tum, session.json) as one
     atomic commit; raises :class:`MapSaveError` with the reason when it cannot.
@@ -177,7 +178,9 @@ def save_session(
     compression): call it off the event loop. This is also the entry point for offline tools
     (``scout replay``) that feed an :class:`~algos.grid.OccupancyGrid` themselves. ``extra_files``
     (name -> content) join the same commit and replace a file of the same name (the 3D pipeline's
-    ``cloud.pcd`` and its 3D ``trajectory.tum``).
+    ``cloud.pcd`` and its 3D ``trajectory.tum``). ``mcap_max_bytes`` > 0 also writes session.mcap
+    (the map, the path, the frames and ``mcap_extras``: scans, 3D cloud, obstacles, drive commands;
+    the size rule is :func:`~drivers.formats.foxglove_schemas.session_mcap`'s).
     """
     d = Path(folder)
     timings: Dict[str, float] = {}
@@ -210,7 +213,8 @@ def save_session(
     files.update(extra_files or {})
     info = dict(meta or {})
     if mcap_max_bytes > 0:  # session.mcap: the same map and path for Foxglove
-        mc = session_mcap(raster.pgm, raster.origin, raster.resolution, traj, mcap_max_bytes)
+        mc = session_mcap(raster.pgm, raster.origin, raster.resolution, traj, mcap_max_bytes,
+                          extras=mcap_extras)
         if mc is not None:
             files[SESSION_MCAP] = mc
         else:

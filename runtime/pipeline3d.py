@@ -27,6 +27,7 @@ from algos.grid import OccupancyGrid
 from algos.odometry3d import Frame3D, Odometry3D, Odometry3DParams
 from algos.voxelmap import VoxelCloud
 from drivers.formats.atomic import TRAJECTORY
+from drivers.formats.foxglove_schemas import SessionExtras
 from drivers.formats.pcd import encode_pcd, load_xyz
 from drivers.formats.poses3d import encode_tum3d, read_times
 from runtime.mapsave import SaveResult, save_session
@@ -81,6 +82,7 @@ class Pipeline3D:
 
     def __init__(self, lio: LioSettings, mapping: Any, initial: Optional[np.ndarray] = None) -> None:
         self.lio = lio
+        self.mapping = mapping
         self.run = Run3D(Odometry3D(odometry_params(lio), initial), VoxelCloud(lio.cloud_voxel, lio.cloud_max_points),
                          OccupancyGrid(grid_params(mapping)))
         self.run.counters.update(frames=0, keyframes=0, empty=0)
@@ -114,8 +116,10 @@ class Pipeline3D:
         info = dict(meta or {})
         info["lio"] = {"frames": self.run.counters["frames"], "keyframes": self.run.counters["keyframes"],
                        "cloud_points": len(c), "cloud_voxel_m": c.voxel, "cpu_ms_median": self.cpu_median_ms()}
+        m = self.mapping  # session.mcap as in 2D ([mapping] mcap), with the voxel map as /cloud
         return save_session(folder, self.run.grid, planar, info, occupied_thresh=occupied_thresh,
-                            free_thresh=free_thresh, extra_files=extra)
+                            free_thresh=free_thresh, extra_files=extra, mcap_max_bytes=m.mcap_max_bytes if m.mcap else 0,
+                            mcap_extras=SessionExtras(cloud=(c.points, c.intensity)))
 
     def cpu_median_ms(self) -> float:
         return float(np.median(self.run.cpu_s) * 1000.0) if self.run.cpu_s else math.nan

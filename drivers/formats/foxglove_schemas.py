@@ -1,6 +1,6 @@
 """Foxglove's well-known message types as JSON: the schemas (JSON Schema, encoding ``jsonschema``) and
-the message builders, shared by the session MCAP (:mod:`runtime.sessionmcap`) and the live view
-(:mod:`runtime.viz`) so both show the same thing.
+the message builders, shared by the session MCAP (:func:`session_mcap`, written by :mod:`runtime.mapsave`) and the
+live view (:mod:`runtime.tasks.viz`) so both show the same thing.
 
 Field names and types are those of Foxglove's schemas (https://docs.foxglove.dev/docs/visualization/
 message-schemas: ``foxglove.Grid``, ``foxglove.PointCloud``, ``foxglove.LaserScan``,
@@ -20,7 +20,8 @@ from __future__ import annotations
 import base64
 import json
 import math
-from typing import Any, Dict, Iterable, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -169,16 +170,57 @@ def drive_command(msg: Any) -> Dict[str, Any]:
 SESSION_MCAP = "session.mcap"
 #: JSON bytes of one odom->base_link FrameTransform, for the size budget
 _TF_BYTES = 260
+#: bytes of one PointCloud point in JSON (16 bytes, base64)
+_POINT_BYTES = 16 * 4 / 3
+
+
+@dataclass
+class SessionExtras:
+    """What a session adds to the map and the path in session.mcap (each optional).
+
+    ``scans``: :class:`runtime.messages.LaserScan` in base_link (the registered scans the session kept,
+    see :class:`runtime.tasks.mapping.builder.ScanHistory`); ``cloud``: the 3D voxel map, ``(xyz (N, 3),
+    intensity (N,) or None)`` in the map frame (the points of cloud.pcd); ``obstacles`` /
+    ``drive``: :class:`runtime.messages.ObstacleState` / ``DriveCommand`` (any object with their fields)."""
+
+    scans: Sequence[Any] = ()
+    cloud: Optional[Tuple[np.ndarray, Optional[np.ndarray]]] = None
+    obstacles: Sequence[Any] = ()
+    drive: Sequence[Any] = ()
+
+
+def _every(n: int, step: int) -> List[int]:
+    """Every ``step``-th index of ``n``, the last one always included."""
+    idx = list(range(0, n, step))
+    if n and idx[-1] != n - 1:
+        idx.append(n - 1)
+    return idx
+
+
+def _thin_cloud(cloud: Tuple[np.ndarray, Optional[np.ndarray]], budget: float) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    xyz, inten = cloud
+    k = max(1, int(math.ceil(xyz.shape[0] * _POINT_BYTES / max(budget, 1.0))))
+    return (xyz, inten) if k == 1 else (xyz[::k], None if inten is None else inten[::k])
 
 
 def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float, traj: np.ndarray,
-                 max_bytes: int, sensors: Sequence[Tuple[str, Sequence[float], float]] = ()) -> Optional[bytes]:
-    """A mapping session as MCAP: ``/map`` (foxglove.Grid, the saved map), ``/trajectory``
-    (foxglove.PosesInFrame, every pose), ``/tf`` (map -> odom, then odom -> base_link over time, one
-    per pose or fewer to stay under ``max_bytes``) and ``/tf_static`` (base_link -> each of
-    ``sensors``: ``(frame, xyz, yaw)``). Everything is stamped from the trajectory; the map and the
-    whole path are logged at its first stamp so Foxglove shows them from the start of playback.
-    None when the grid alone would not fit in ``max_bytes``."""
+                 max_bytes: int, sensors: Sequence[Tuple[str, Sequence[float], float]] = (),
+                 extras: Optional[SessionExtras] = None) -> Optional[bytes]:
+    """A mapping session as MCAP. Foxglove's schemas: ``/map`` (foxglove.Grid, the saved map),
+    ``/trajectory`` (foxglove.PosesInFrame, every pose), ``/tf`` (map -> odom, then odom -> base_link
+    over time), ``/tf_static`` (base_link -> each of ``sensors``: ``(frame, xyz, yaw)``), and with
+    ``extras``: ``/scan`` (foxglove.LaserScan in base_link at each scan's stamp; no-return beams are 0,
+    JSON has no infinity) and ``/cloud`` (foxglove.PointCloud in map, x y z intensity float32). Scout's
+    own schemas: ``/obstacles`` (scout.ObstacleState) and ``/drive`` (scout.DriveCommand). A channel
+    without messages is left out.
+
+    The size bound ``max_bytes``: the map and the whole path are always written (None when they
+    alone do not fit); the cloud next, thinned to every k-th point when it would take more than half
+    of what is left; then the streams (/tf, /scan, /obstacles, /drive) share the rest: when their
+    total is over it, each keeps every k-th message (one k for all, the last message of each kept).
+    The map, the path and the cloud are logged at the first stamp so Foxglove shows them from the
+    start of playback; everything is stamped from the data, not from the save."""
+    ex = extras or SessionExtras()
     traj = np.asarray(traj, dtype=np.float64).reshape(-1, 4)
     t0 = float(traj[0, 0]) if traj.shape[0] else 0.0
     ns = lambda t: int(round(max(t, 0.0) * 1e9))  # noqa: E731
@@ -187,22 +229,39 @@ def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float
     budget = max_bytes - len(grid_msg) - len(path_msg) - 8192
     if budget < 0:
         return None
+    cloud_msg = b""
+    if ex.cloud is not None and ex.cloud[0].shape[0]:
+        cloud_msg = encode(point_cloud(t0, "map", *_thin_cloud(ex.cloud, budget / 2)))
+        budget -= len(cloud_msg)
+    streams: List[Tuple[str, str, List[Tuple[float, bytes]]]] = [
+        ("/scan", "foxglove.LaserScan", [(s.stamp, encode(laser_scan(s.stamp, "base_link", s.origin, 0.0, s.angle_min,
+                                                                     s.angle_increment, s.ranges, s.intensities)))
+                                         for s in ex.scans]),
+        ("/obstacles", "scout.ObstacleState", [(m.stamp, encode(obstacle_state(m))) for m in ex.obstacles]),
+        ("/drive", "scout.DriveCommand", [(m.stamp, encode(drive_command(m))) for m in ex.drive]),
+    ]
     n = traj.shape[0]
-    step = max(1, int(math.ceil(n * _TF_BYTES / budget))) if n else 1
+    total = n * _TF_BYTES + sum(len(b) for _, _, msgs in streams for _, b in msgs)
+    step = max(1, int(math.ceil(total / budget))) if total and budget > 0 else 1
     w = McapWriter()
     ch = {}
-    for topic, schema in (("/map", "foxglove.Grid"), ("/trajectory", "foxglove.PosesInFrame"),
-                          ("/tf", "foxglove.FrameTransform"), ("/tf_static", "foxglove.FrameTransform")):
+    topics = [("/map", "foxglove.Grid"), ("/trajectory", "foxglove.PosesInFrame"), ("/tf", "foxglove.FrameTransform"),
+              ("/tf_static", "foxglove.FrameTransform")]
+    topics += [("/cloud", "foxglove.PointCloud")] if cloud_msg else []
+    topics += [(t, schema) for t, schema, msgs in streams if msgs]
+    for topic, schema in topics:
         ch[topic] = w.add_channel(topic, w.add_schema(schema, "jsonschema", schema_bytes(schema)), "json")
     w.add_message(ch["/tf"], ns(t0), encode(frame_transform(t0, "map", "odom")))
     for name, xyz, yaw in sensors:
         w.add_message(ch["/tf_static"], ns(t0), encode(frame_transform(t0, "base_link", name, xyz, yaw)))
     w.add_message(ch["/map"], ns(t0), grid_msg)
     w.add_message(ch["/trajectory"], ns(t0), path_msg)
-    idx = list(range(0, n, step))
-    if n and idx[-1] != n - 1:
-        idx.append(n - 1)
-    for i in idx:
-        t, x, y, yaw = traj[i]
-        w.add_message(ch["/tf"], ns(t), encode(frame_transform(t, "odom", "base_link", (x, y, 0.0), yaw)))
+    if cloud_msg:
+        w.add_message(ch["/cloud"], ns(t0), cloud_msg)
+    timed = [(ns(traj[i, 0]), ch["/tf"], encode(frame_transform(traj[i, 0], "odom", "base_link",
+                                                               (traj[i, 1], traj[i, 2], 0.0), traj[i, 3])))
+             for i in _every(n, step)]
+    timed += [(ns(msgs[i][0]), ch[topic], msgs[i][1]) for topic, _, msgs in streams for i in _every(len(msgs), step)]
+    for t, c, data in sorted(timed, key=lambda m: m[0]):  # in log-time order (stable: a topic keeps its order)
+        w.add_message(c, t, data)
     return w.finish()

@@ -293,7 +293,7 @@ def _write_run(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
                 folder, mapper.grid, traj, _finite(session),
                 occupied_thresh=cfg.mapping.occupied_thresh, free_thresh=cfg.mapping.free_thresh,
                 png=cfg.mapping.save_png, png_level=cfg.mapping.png_compression,
-                mcap_max_bytes=cfg.mapping.mcap_max_bytes if cfg.mapping.mcap else 0,
+                mcap_max_bytes=cfg.mapping.mcap_max_bytes if cfg.mapping.mcap else 0, mcap_extras=mapper.extras(),
             )
             session["timings"]["map_save_s"] = round(time.perf_counter() - t_map, 4)
         else:

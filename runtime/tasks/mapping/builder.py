@@ -19,9 +19,11 @@ import numpy as np
 
 from algos.grid import GridParams, OccupancyGrid
 from algos.scan_pose import RotationGate
+from drivers.formats.foxglove_schemas import SessionExtras
 from runtime import mapsave
 from runtime.settings.convert import to_params
 from runtime.messages import ImuSample, LaserScan, RegisteredScan
+from runtime.tasks.mapping.history import ScanHistory
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.settings.mapping import MappingSettings
@@ -97,7 +99,8 @@ def integrate(grid: OccupancyGrid, scan: LaserScan, pose: Pose) -> Any:
 
 class MapBuilder:
     """Grid, trajectory and the per-scan decision (see the module doc); ``counters`` counts the
-    refusals (``gated``, ``throttled``) into the dict given (the session's)."""
+    refusals (``gated``, ``throttled``) into the dict given (the session's). ``scans`` keeps an even,
+    bounded sample of the accepted scans for session.mcap's ``/scan`` (:class:`ScanHistory`)."""
 
     def __init__(self, settings: "MappingSettings", counters: Optional[Dict[str, int]] = None) -> None:
         self.settings = settings
@@ -107,6 +110,7 @@ class MapBuilder:
         self.counters: Dict[str, int] = counters if counters is not None else collections.defaultdict(int)
         #: The pose of the last scan handed to integration (for the throttle).
         self.last_integrated: Optional[Pose] = None
+        self.scans = ScanHistory()
 
     def accept(self, reg: RegisteredScan) -> Optional[Pose]:
         """Record ``reg``'s pose in the trajectory; the pose to integrate its scan at, or None when
@@ -126,6 +130,7 @@ class MapBuilder:
             self.counters["throttled"] += 1
             return None
         self.last_integrated = pose
+        self.scans.add(scan)
         return pose
 
     def on_imu(self, msg: ImuSample) -> None:
@@ -138,6 +143,11 @@ class MapBuilder:
         self.grid.clear()
         self.trajectory.clear()
         self.last_integrated = None
+        self.scans.clear()
+
+    def extras(self) -> SessionExtras:
+        """What session.mcap gets besides the map and the path: the kept scans."""
+        return SessionExtras(scans=list(self.scans.items))
 
 
 class OfflineMapper(MapBuilder):
@@ -164,4 +174,5 @@ class OfflineMapper(MapBuilder):
             png=s.save_png,
             png_level=s.png_compression,
             mcap_max_bytes=s.mcap_max_bytes if s.mcap else 0,
+            mcap_extras=self.extras(),
         )

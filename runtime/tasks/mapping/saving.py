@@ -13,13 +13,14 @@ import logging
 import shutil
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Dict
+from typing import TYPE_CHECKING, Any, Dict, Optional
 
 import msgspec
 import numpy as np
 
 from algos.grid import OccupancyGrid
 from drivers.formats import atomic
+from drivers.formats.foxglove_schemas import SessionExtras
 from runtime import mapsave
 from runtime.control import CommandError
 
@@ -44,10 +45,11 @@ def save_job(
     png: bool,
     level: int,
     mcap_max_bytes: int = 0,
+    mcap_extras: Optional[SessionExtras] = None,
 ) -> mapsave.SaveResult:
     """The worker's part of a save (the whole folder, atomically)."""
     return mapsave.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level,
-                                mcap_max_bytes=mcap_max_bytes)
+                                mcap_max_bytes=mcap_max_bytes, mcap_extras=mcap_extras)
 
 
 def remove_session(maps_dir: Path, folder: Path) -> bool:
@@ -105,7 +107,7 @@ async def save(m: "MappingSession", why: str) -> Dict[str, Any]:
         try:
             res = await m.in_worker(
                 save_job, folder, m.grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression,
-                s.mcap_max_bytes if s.mcap else 0,
+                s.mcap_max_bytes if s.mcap else 0, m.mcap_extras() if s.mcap else None,
             )
         except atomic.MapSaveError as e:
             m.counters["save_failures"] += 1

@@ -7,6 +7,10 @@ the loop (trajectory, gate, throttle), the grid integration on the map worker. E
 on a save, a save always sees a consistent map, and no lock is needed. Scans accepted while the
 worker is held (a long save) wait in a bounded backlog (``queue_depth``, oldest dropped and counted).
 
+On a rover (obstacle monitor / drive decision in the config) the session also records the obstacle
+states and drive commands of the session, bounded (:class:`RecentLog`: the latest, at most 10 Hz), for
+session.mcap's ``/obstacles`` and ``/drive``; they do not touch the map.
+
 All times are ``app.clock()`` (see :class:`runtime.app.App`), so a replay behaves as the live run did.
 """
 
@@ -23,13 +27,16 @@ from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 
 from algos.grid import OccupancyGrid
 from drivers.formats import atomic
+from drivers.formats.foxglove_schemas import SessionExtras
 from runtime.aio import wait_event
 from runtime.bus import Subscription
 from runtime.control import CommandError
-from runtime.messages import ImuSample, LaserScan, MappingEvent, RegisteredScan
+from runtime.messages import DriveCommand, ImuSample, LaserScan, MappingEvent, ObstacleState, RegisteredScan
 from runtime.tasks.mapping import saving
 from runtime.tasks.mapping import status as status_mod
+from runtime.tasks.decision import motor_devices
 from runtime.tasks.mapping.builder import MapBuilder, Pose, Trajectory, integrate
+from runtime.tasks.mapping.history import RecentLog
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
@@ -51,6 +58,10 @@ class MappingSession:
         self.maps_dir = Path(self.cfg.maps_dir)
         self.counters: Dict[str, int] = collections.defaultdict(int)
         self.builder = MapBuilder(self.cfg, self.counters)
+        #: The session's obstacle states and drive commands for session.mcap (a change of level /
+        #: action is always kept).
+        self.obstacles = RecentLog(key=lambda m: m.level)
+        self.drive = RecentLog(key=lambda m: m.action)
         self.worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-map")
         self.running = False  # a session is collecting scans
         self.saving = 0  # saves in progress
@@ -108,6 +119,17 @@ class MappingSession:
             "mapping",
             MappingEvent(stamp=now, recv=now, event=event, state=self.state, session=self.session_name, path=path, error=error),  # type: ignore[arg-type]
         )
+
+    def mcap_extras(self) -> SessionExtras:
+        """session.mcap's scans, obstacle states and drive commands (copies: the save runs on the worker)."""
+        ex = self.builder.extras()
+        ex.obstacles, ex.drive = list(self.obstacles.items), list(self.drive.items)
+        return ex
+
+    def rover_topics(self) -> List[str]:
+        """``obstacles`` / ``drive`` when the config runs the tasks that publish them."""
+        cfg, motors = self.app.cfg, bool(motor_devices(self.app))
+        return [t for t, on in (("obstacles", cfg.obstacles.enabled), ("drive", cfg.decision.enabled)) if on and motors]
 
     async def in_worker(self, fn: Any, *args: Any) -> Any:
         loop = asyncio.get_running_loop()
@@ -176,6 +198,8 @@ class MappingSession:
         self.started_wall = when.astimezone()
         self.started_mono = self.app.clock()
         await self.in_worker(self.builder.reset)
+        self.obstacles.clear()
+        self.drive.clear()
         self.counters.clear()
 
     async def _resume(self) -> None:
@@ -224,6 +248,8 @@ class MappingSession:
                 await self.in_worker(self.grid.clear)
                 self.trajectory.clear()
                 self.backlog.clear()
+                self.obstacles.clear()
+                self.drive.clear()
                 name = self.session_name
                 self.folder = None
                 log.warning("mapping session %s discarded%s", name, " and its folder deleted" if removed else "")
@@ -247,6 +273,12 @@ class MappingSession:
             self.on_registered(msg)
         elif isinstance(msg, ImuSample):
             self.builder.on_imu(msg)
+        elif isinstance(msg, ObstacleState):
+            if self.running:
+                self.obstacles.add(msg)
+        elif isinstance(msg, DriveCommand):
+            if self.running:
+                self.drive.add(msg)
 
     def on_registered(self, reg: RegisteredScan) -> None:
         """One registered scan: into the trajectory and, unless refused, towards the grid."""
@@ -322,6 +354,7 @@ class MappingSession:
         subs = [inbox]
         if cfg.gate_rotation_rate > 0 and cfg.imu_topic:
             subs.append(app.bus.subscribe(cfg.imu_topic, "mapping", depth=max(depth, 32), policy="latest"))
+        subs += [app.bus.subscribe(t, "mapping", depth=max(depth, 4), policy="latest") for t in self.rover_topics()]
         self._inbox = inbox
 
         async def consume(sub: Subscription) -> None:
