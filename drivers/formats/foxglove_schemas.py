@@ -168,8 +168,10 @@ def drive_command(msg: Any) -> Dict[str, Any]:
 # -- the session file --------------------------------------------------------------------------------
 
 SESSION_MCAP = "session.mcap"
-#: JSON bytes of one odom->base_link FrameTransform, for the size budget
-_TF_BYTES = 260
+#: JSON bytes of one odom->base_link FrameTransform (at most), for the size budget
+_TF_BYTES = 300
+#: bytes of a Message record besides its data (opcode, length, channel, sequence, two times)
+_RECORD = 1 + 8 + 2 + 4 + 8 + 8
 #: bytes of one PointCloud point in JSON (16 bytes, base64)
 _POINT_BYTES = 16 * 4 / 3
 
@@ -203,6 +205,18 @@ def _thin_cloud(cloud: Tuple[np.ndarray, Optional[np.ndarray]], budget: float) -
     return (xyz, inten) if k == 1 else (xyz[::k], None if inten is None else inten[::k])
 
 
+def _step(sizes: Sequence[np.ndarray], budget: float) -> int:
+    """The smallest k such that every k-th message of each stream (and its last) fits in ``budget``."""
+    total = float(sum(float(a.sum()) for a in sizes))
+    step = max(1, int(math.ceil(total / budget))) if total and budget > 0 else 1
+    while True:
+        kept = sum(float(a[_every(a.shape[0], step)].sum()) for a in sizes if a.shape[0])
+        if kept <= budget or step >= max(a.shape[0] for a in sizes):
+            break
+        step += max(1, step // 8)
+    return step
+
+
 def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float, traj: np.ndarray,
                  max_bytes: int, sensors: Sequence[Tuple[str, Sequence[float], float]] = (),
                  extras: Optional[SessionExtras] = None) -> Optional[bytes]:
@@ -222,7 +236,9 @@ def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float
     start of playback; everything is stamped from the data, not from the save."""
     ex = extras or SessionExtras()
     traj = np.asarray(traj, dtype=np.float64).reshape(-1, 4)
-    t0 = float(traj[0, 0]) if traj.shape[0] else 0.0
+    firsts = [float(traj[0, 0])] if traj.shape[0] else []
+    firsts += [float(s[0].stamp) for s in (ex.scans, ex.obstacles, ex.drive) if len(s)]
+    t0 = min(firsts) if firsts else 0.0  # the first stamp of the session
     ns = lambda t: int(round(max(t, 0.0) * 1e9))  # noqa: E731
     grid_msg = encode(grid(t0, "map", origin, resolution, pgm_to_cells(pgm)))
     path_msg = encode(poses_in_frame(t0, "odom", traj[:, 1:4]))
@@ -241,8 +257,8 @@ def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float
         ("/drive", "scout.DriveCommand", [(m.stamp, encode(drive_command(m))) for m in ex.drive]),
     ]
     n = traj.shape[0]
-    total = n * _TF_BYTES + sum(len(b) for _, _, msgs in streams for _, b in msgs)
-    step = max(1, int(math.ceil(total / budget))) if total and budget > 0 else 1
+    sizes = [np.full(n, _TF_BYTES + _RECORD)] + [np.array([len(b) + _RECORD for _, b in msgs]) for _, _, msgs in streams]
+    step = _step(sizes, budget)
     w = McapWriter()
     ch = {}
     topics = [("/map", "foxglove.Grid"), ("/trajectory", "foxglove.PosesInFrame"), ("/tf", "foxglove.FrameTransform"),
