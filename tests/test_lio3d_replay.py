@@ -34,7 +34,7 @@ def test_replay_a_folder_of_pcd_scans(shared_data: Path, tmp_path: Path, capsys)
     assert cli(["replay", str(src), "--out", str(tmp_path / "out"), "--progress", "never"]) == 0
     folder = Path(capsys.readouterr().out.strip().splitlines()[-1])
     names = sorted(p.name for p in folder.iterdir())
-    assert names == ["cloud.pcd", "map.pgm", "map.png", "map.yaml", "session.json", "trajectory.tum"]
+    assert names == ["cloud.pcd", "map.pgm", "map.png", "map.yaml", "session.json", "session.mcap", "trajectory.tum"]
     st, P = read_tum3d(folder / "trajectory.tum")
     assert st.shape == (N,) and np.allclose(st, times, atol=1e-6)
     assert np.ptp(P[:, 2, 3]) > 0.1  # a 3D trajectory, not a planar one
