@@ -86,11 +86,12 @@ class MappingSettings(Section, frozen=True, kw_only=True):
     save_png: Annotated[bool, doc("also write map.png, a preview with the trajectory drawn")] = True
     png_compression: Annotated[int, doc("zlib level of map.png (1 fastest .. 9 smallest)", ge=1, le=9)] = 1
     mcap: Annotated[
-        bool, doc("also write session.mcap (map, trajectory, frames as Foxglove JSON messages; opens in Foxglove)")
+        bool, doc("also write session.mcap (map, trajectory, frames, scans, 3D cloud, obstacles, drive commands "
+                  "as Foxglove JSON messages; opens in Foxglove)")
     ] = True
     mcap_max_bytes: Annotated[
-        int, doc("session.mcap size bound: fewer transforms past it; no file when the map alone is bigger", "bytes",
-                 ge=65536)
+        int, doc("session.mcap size bound: past it the cloud is thinned and every k-th transform/scan/obstacle/drive "
+                 "message kept; no file when the map and path alone are bigger", "bytes", ge=65536)
     ] = 67108864
     queue_depth: Annotated[
         int,
