@@ -29,7 +29,7 @@ from runtime.devices.contract import DeviceType
 from runtime.health import health_loop, snapshot, summary_line
 from runtime.loop import StallProbe, loop_name
 from runtime.sdnotify import Notifier, watchdog_interval
-from runtime.services import ImuEstimate, ImuRelay, MappingService
+from runtime.services import DriveDirection, ImuEstimate, ImuRelay, MappingService
 from runtime.settings.sections import ScoutConfig
 from runtime.supervisor import ORDER_SERVICE, Supervisor, TaskSpec, TaskState
 
@@ -81,6 +81,8 @@ class App:
         self.imu_relay: Optional[ImuRelay] = None
         #: The imu task's estimators, for the IMU devices' calibration commands (stillness, bias, yaw).
         self.imu_estimate: Optional[ImuEstimate] = None
+        #: The decision task's travel direction, for the obstacle classifier's sector.
+        self.drive: Optional[DriveDirection] = None
         self._built = False
         # Import every task module and this config's device modules now, before the loop's clock (the
         # stall probe) starts: the first import of scipy & co. takes about a second and used to run

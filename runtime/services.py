@@ -1,7 +1,7 @@
 """The typed services tasks offer each other, and devices, through :class:`runtime.app.App`.
 
 Why Protocols here rather than the classes: ``App`` declares what it offers (``app.mapping``,
-``app.imu_relay``, ``app.imu_estimate``) without importing the task modules that implement them, and a
+``app.imu_relay``, ``app.imu_estimate``, ``app.drive``) without importing the task modules that implement them, and a
 user depends only on the few calls it uses. A device that needs a task's state (the WT61C calibration
 commands ask the imu task whether the device is still, and reset its bias and yaw afterwards) reads
 the service instead of importing the task. Each service is ``None`` on an App whose config does not
@@ -67,4 +67,13 @@ class ImuEstimate(Protocol):
 
     def zero_yaw(self, device: str = "") -> None:
         """The device's yaw was zeroed: zero the estimator's yaw too."""
+        ...
+
+
+class DriveDirection(Protocol):
+    """The decision task's travel direction, which the obstacle classifier needs to know which sector
+    to watch (``forward`` unless the rover is backing up)."""
+
+    def direction(self) -> str:
+        """``forward`` or ``backward``."""
         ...

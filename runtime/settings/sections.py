@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Dict
+from typing import Annotated, Dict, List
 
 import msgspec
 
@@ -21,6 +21,10 @@ from runtime.settings.rosbag import RosbagSettings
 from runtime.settings.sim import SimSettings
 from runtime.settings.slam import SlamSettings
 from runtime.settings.viz import VizSettings
+
+
+#: Device types that drive the motors (the Arduino and its twin).
+MOTOR_TYPES = ("arduino", "arduino-emulator")
 
 
 class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -51,3 +55,8 @@ class ScoutConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
 
     def enabled_devices(self) -> Dict[str, DeviceConfig]:
         return {n: d for n, d in self.devices.items() if d.enabled}
+
+    def motor_devices(self) -> List[str]:
+        """The enabled motor controllers: with one, the rover's safety chain (obstacles, decision)
+        runs, and a mapping session also keeps the obstacle states and drive commands."""
+        return [n for n, d in self.enabled_devices().items() if d.type_name in MOTOR_TYPES]

@@ -45,7 +45,6 @@ if TYPE_CHECKING:  # pragma: no cover
 log = logging.getLogger("scout.decision")
 
 #: Device types that consume ``drive``: the safety chain is built only when one is configured.
-MOTOR_TYPES = ("arduino", "arduino-emulator")
 
 _STATES: "weakref.WeakKeyDictionary[Any, DecisionState]" = weakref.WeakKeyDictionary()
 
@@ -53,16 +52,6 @@ _STATES: "weakref.WeakKeyDictionary[Any, DecisionState]" = weakref.WeakKeyDictio
 def _reason_key(reason: str) -> str:
     """A reason without its numbers, for counting: 'loop stall 450 ms' -> 'loop stall'."""
     return re.sub(r"\s+", " ", re.sub(r"\([^)]*\)|[-+]?\d+(\.\d+)?\s*m?s\b", "", reason)).strip(" :;")
-
-
-def motor_devices(app: "App") -> List[str]:
-    return [n for n, d in app.cfg.enabled_devices().items() if d.type_name in MOTOR_TYPES]
-
-
-def travel_direction(app: "App") -> str:
-    """The direction whose sector the obstacle classifier must watch (forward unless backing up)."""
-    st = _STATES.get(app)
-    return st.core.direction() if st is not None else "forward"
 
 
 def state_for(app: "App") -> Optional["DecisionState"]:
@@ -103,6 +92,10 @@ class DecisionState:
         self.stop_reasons: Dict[str, int] = {}
         #: For STOPs caused by an obstacle: scan data arrival (ObstacleState.recv) -> STOP published.
         self.obstacle_stop_latency = Window(512)
+
+    def direction(self) -> str:
+        """The direction the rover travels (its obstacle sector): forward unless backing up."""
+        return self.core.direction()
 
     # -- the decision -----------------------------------------------------------------------------
     def failsafe_reasons(self, now: float) -> List[str]:
@@ -239,10 +232,11 @@ async def _on_shutdown(st: DecisionState) -> None:
 
 
 def build(app: "App") -> List[TaskSpec]:
-    if not app.cfg.decision.enabled or not motor_devices(app):
+    if not app.cfg.decision.enabled or not app.cfg.motor_devices():
         return []
     st = DecisionState(app)
     _STATES[app] = st
+    app.drive = st  # the obstacle classifier asks which sector to watch
     app.status_providers["drive"] = st.snapshot
     app.summary_providers["drive"] = st.summary
 

@@ -30,7 +30,6 @@ from algos.obstacles import Classification, Hysteresis, ObstacleParams, classify
 from runtime.messages import LaserScan, ObstacleCluster, ObstacleState, PointCloud
 from runtime.settings.convert import to_params
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
-from runtime.tasks.decision import motor_devices, travel_direction
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
@@ -167,7 +166,7 @@ async def _run_obstacles(app: "App", mon: ObstacleMonitor, state: TaskState) -> 
                 newest[s.device] = s  # a backlog: only the newest scan of each source matters
             for scan in newest.values():
                 t0 = time.perf_counter()
-                out = mon.process(scan, travel_direction(app), app.clock())
+                out = mon.process(scan, (app.drive.direction() if app.drive is not None else "forward"), app.clock())
                 if out is not None:
                     app.bus.publish("obstacles", out)
                 state.step(time.perf_counter() - t0)
@@ -218,7 +217,7 @@ async def _run_cloud_to_scan(app: "App", state: TaskState) -> None:
 
 def build(app: "App") -> List[TaskSpec]:
     c = app.cfg.obstacles
-    if not c.enabled or not motor_devices(app):
+    if not c.enabled or not app.cfg.motor_devices():
         return []
     mon = ObstacleMonitor(c)
     app.status_providers["obstacles"] = lambda: mon.snapshot(app.clock())

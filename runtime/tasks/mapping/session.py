@@ -34,7 +34,6 @@ from runtime.control import CommandError
 from runtime.messages import DriveCommand, ImuSample, LaserScan, MappingEvent, ObstacleState, RegisteredScan
 from runtime.tasks.mapping import saving
 from runtime.tasks.mapping import status as status_mod
-from runtime.tasks.decision import motor_devices
 from runtime.tasks.mapping.builder import MapBuilder, Pose, Trajectory, integrate
 from runtime.tasks.mapping.history import RecentLog
 
@@ -128,7 +127,7 @@ class MappingSession:
 
     def rover_topics(self) -> List[str]:
         """``obstacles`` / ``drive`` when the config runs the tasks that publish them."""
-        cfg, motors = self.app.cfg, bool(motor_devices(self.app))
+        cfg, motors = self.app.cfg, bool(self.app.cfg.motor_devices())
         return [t for t, on in (("obstacles", cfg.obstacles.enabled), ("drive", cfg.decision.enabled)) if on and motors]
 
     async def in_worker(self, fn: Any, *args: Any) -> Any:
