@@ -110,36 +110,43 @@ def match(
     n_th = int(math.ceil(prm.window_yaw / dth))
     n_xy = int(math.ceil(prm.window_xy / res))
     offs = np.arange(-n_xy, n_xy + 1, b)  # block corners (fine-cell offsets)
+    di_b, dj_b = (a.reshape(-1) for a in np.meshgrid(offs, offs, indexing="ij"))
     best_score, best = -1.0, g0.copy()
     evaluated = 0
-    cands = []
-    rots = []
-    for k in range(-n_th, n_th + 1):
-        th = g0[2] + k * dth
-        c, s = math.cos(th), math.sin(th)
-        w = np.column_stack([c * q[:, 0] - s * q[:, 1] + g0[0], s * q[:, 0] + c * q[:, 1] + g0[1]])
-        ci, cj = grid.cells(w)
-        rots.append((th, ci, cj))
-        # coarse scores of every block: (len(offs)^2,)
-        di, dj = np.meshgrid(offs, offs, indexing="ij")
-        sc = _lookup(grid.coarse, ci[None, :] + di.reshape(-1, 1), cj[None, :] + dj.reshape(-1, 1)).mean(axis=1)
-        for m in range(sc.shape[0]):
-            cands.append((float(sc[m]), len(rots) - 1, int(di.reshape(-1)[m]), int(dj.reshape(-1)[m])))
-    cands.sort(key=lambda t: -t[0])
+    # every rotation's cells and coarse block scores at once (in chunks of rotations to bound the
+    # memory): a Python loop per rotation costs more than the whole search on a small window
+    ths = g0[2] + np.arange(-n_th, n_th + 1) * dth
+    ci_all = np.empty((ths.size, q.shape[0]), dtype=np.int64)
+    cj_all = np.empty_like(ci_all)
+    coarse = np.empty((ths.size, di_b.size))
+    step = max(1, 1_000_000 // max(1, di_b.size * q.shape[0]))
+    for a in range(0, ths.size, step):
+        c, s = np.cos(ths[a:a + step])[:, None], np.sin(ths[a:a + step])[:, None]
+        wx = c * q[None, :, 0] - s * q[None, :, 1] + g0[0]
+        wy = s * q[None, :, 0] + c * q[None, :, 1] + g0[1]
+        ci = np.floor((wx - grid.origin[0]) / res).astype(np.int64)
+        cj = np.floor((wy - grid.origin[1]) / res).astype(np.int64)
+        ci_all[a:a + step], cj_all[a:a + step] = ci, cj
+        coarse[a:a + step] = _lookup(grid.coarse, ci[:, None, :] + di_b[None, :, None],
+                                     cj[:, None, :] + dj_b[None, :, None]).mean(axis=2)
+    flat = coarse.reshape(-1)
+    order = np.argsort(-flat, kind="stable")  # best bound first; ties in rotation, block order
     fi, fj = (a.reshape(-1) for a in np.meshgrid(np.arange(b), np.arange(b), indexing="ij"))
-    for bound, r, i0, j0 in cands:
+    nb = di_b.size
+    for o in order:
+        bound = float(flat[o])
         if bound <= best_score:
             break  # every remaining block is bounded below the best full-resolution score
-        th, ci, cj = rots[r]
-        di, dj = i0 + fi, j0 + fj
+        r, m0 = divmod(int(o), nb)
+        di, dj = int(di_b[m0]) + fi, int(dj_b[m0]) + fj
         keep = (np.abs(di) <= n_xy) & (np.abs(dj) <= n_xy)
         di, dj = di[keep], dj[keep]
-        sc = _lookup(grid.fine, ci[None, :] + di[:, None], cj[None, :] + dj[:, None]).mean(axis=1)
+        sc = _lookup(grid.fine, ci_all[r][None, :] + di[:, None], cj_all[r][None, :] + dj[:, None]).mean(axis=1)
         evaluated += int(sc.shape[0])
         m = int(np.argmax(sc))
         if sc[m] > best_score:
             best_score = float(sc[m])
-            best = np.array([g0[0] + di[m] * res, g0[1] + dj[m] * res, th])
+            best = np.array([g0[0] + di[m] * res, g0[1] + dj[m] * res, float(ths[r])])
     return CorrelativeResult(best, max(best_score, 0.0), evaluated)
 
 

@@ -36,6 +36,7 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
+from algos.frontend import CorrelativeSearch, FrontEndParams, doubtful
 from algos.icp import IcpParams, IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -133,6 +134,8 @@ class OdometryParams:
     min_twist_dt: float
     max_speed: float
     max_turn_rate: float
+    #: The laser-only front end (:mod:`algos.frontend`): a correlative search when ICP is doubtful.
+    frontend: FrontEndParams
 
     def __post_init__(self) -> None:
         if self.submap_keyframes < 1:
@@ -197,9 +200,13 @@ class LaserOdometry:
         self.snap_matcher = Matcher(replace(self.params.icp, degeneracy_threshold=self.params.revisit_degeneracy))
         #: one iteration from a pose: its score is that pose's (the residuals precede the step)
         self.score_matcher = Matcher(replace(self.params.icp, max_iterations=1, degeneracy_threshold=0.0))
+        self.searcher = CorrelativeSearch(self.params.frontend)
+        self._map_version = 0  # bumped when self.reference changes (the search's grid follows it)
         self._odom_anchor: Optional[Tuple[np.ndarray, np.ndarray]] = None  # (odometry pose, estimate)
         self.scans = 0
         self.counters: Dict[str, int] = {"scans": 0, "matched": 0, "failed": 0, "keyframes": 0, "degenerate": 0}
+        if self.params.frontend.enabled:
+            self.counters.update(frontend_doubts=0, frontend_searches=0, frontend_kept=0)
         self.fail_reasons: Dict[str, int] = {}
         #: (guess name, score, ok) of every match tried for the last scan (diagnostics).
         self.last_hypotheses: List[Tuple[str, float, bool, str]] = []
@@ -309,6 +316,31 @@ class LaserOdometry:
                 best, best_name = r, n
         return best, best_name, runs
 
+    def _front_end(
+        self, q: np.ndarray, res: IcpResult, prior: str, runs: int, guess: np.ndarray, stamp: float,
+    ) -> Tuple[IcpResult, str, int]:
+        """When the ICP result is doubtful (:func:`algos.frontend.doubtful`), search the window around
+        the prior correlatively, refine the best pose by ICP, and keep it when it explains the scan
+        better by ``frontend.margin`` (counted: doubts, searches refined, results kept)."""
+        fe = self.params.frontend
+        dt = stamp - self.stamp if self.stamp is not None else 0.0
+        if not doubtful(res, guess, self.pose, dt, fe):
+            return res, prior, runs
+        self.counters["frontend_doubts"] += 1
+        ref = self.reference
+        assert ref is not None
+        c = self.searcher.search(ref.points, self._map_version, q, guess)
+        if c.score < fe.min_search_score:
+            return res, prior, runs
+        self.counters["frontend_searches"] += 1
+        r = self.matcher.match(ref, q, c.pose)
+        runs += 1
+        self.last_hypotheses.append(("correlative", r.score, r.ok, r.reason))
+        if r.ok and (not res.ok or r.score > res.score + fe.margin):
+            self.counters["frontend_kept"] += 1
+            return r, "correlative", runs
+        return res, prior, runs
+
     def _accept(self, res: IcpResult) -> IcpResult:
         """A match that explains too few of its points is not trusted (the prior is kept)."""
         if res.ok and res.score < self.params.min_score:
@@ -347,6 +379,8 @@ class LaserOdometry:
             if stride > 1:
                 q = q[::stride]
             res, prior, runs = self._match(q, guesses)
+            if prm.frontend.enabled:
+                res, prior, runs = self._front_end(q, res, prior, runs, guess, stamp)
             res = self._accept(res)
             self.counters["matches_run"] = self.counters.get("matches_run", 0) + runs
             if res.ok:
@@ -524,6 +558,7 @@ class LaserOdometry:
             if self._rev_ok:
                 tables += [k.table for k in revisit]
             self.reference = Reference.from_tables(tables)
+            self._map_version += 1
             self._since_rebuild = 0
             self._ref_rev = self._rev_ok
             self.counters["map_rebuilds"] = self.counters.get("map_rebuilds", 0) + 1

@@ -217,6 +217,49 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     ] = 0.01
     max_speed: Annotated[float, doc("cap of that twist's speed (0 = no cap)", "m/s", ge=0)] = 10.0
     max_turn_rate: Annotated[float, doc("cap of that twist's turn rate (0 = no cap)", "rad/s", ge=0)] = 10.0
+    # the laser-only front end (algos/frontend.py): off by default, on in config/carmen-laser.toml
+    frontend_enabled: Annotated[
+        bool,
+        doc("when an ICP match is doubtful, search a window around the prior correlatively and refine "
+            "that by ICP, keeping the better (the laser-only case: fast turns the prior misses)"),
+    ] = False
+    frontend_doubt_score: Annotated[
+        float, doc("doubtful: the match explains fewer of its points than this ...", ge=0, le=1)
+    ] = 0.6
+    frontend_doubt_correction_xy: Annotated[
+        float, doc("... or moved its first guess farther than this ...", "m", gt=0)
+    ] = 0.1
+    frontend_doubt_correction_yaw: Annotated[
+        float, doc("... or turned it more than this ...", "rad", gt=0)
+    ] = math.radians(5.0)
+    frontend_doubt_turn_rate: Annotated[
+        float, doc("... or the guess or the result turns faster than this (0 = not a reason) ...", "rad/s", ge=0)
+    ] = 0.5
+    frontend_doubt_degenerate: Annotated[bool, doc("... or the match is degenerate")] = True
+    frontend_margin: Annotated[
+        float, doc("the refined correlative match wins only with a score higher by this much", ge=0, le=1)
+    ] = 0.02
+    frontend_min_search_score: Annotated[
+        float, doc("the correlative search's best must score at least this to be refined", ge=0, le=1)
+    ] = 0.3
+    frontend_search_range: Annotated[
+        float, doc("only scan points nearer than this enter the search (0 = all; far ones slow it)", "m", ge=0)
+    ] = 8.0
+    frontend_search_resolution: Annotated[
+        float, doc("correlative search: grid cell (ICP refines the result: coarse is enough)", "m", gt=0)
+    ] = 0.1
+    frontend_search_window_xy: Annotated[
+        float, doc("correlative search: +- this around the prior", "m", gt=0)
+    ] = 0.3
+    frontend_search_window_yaw: Annotated[
+        float, doc("correlative search: +- this turn around the prior", "rad", gt=0, le=math.pi)
+    ] = math.radians(25.0)
+    frontend_search_levels: Annotated[
+        int, doc("correlative search: coarse level (blocks of 2^k cells)", ge=0, le=6)
+    ] = 1
+    frontend_search_max_points: Annotated[
+        int, doc("correlative search: at most this many scan points", ge=10)
+    ] = 200
     publish_topic: Annotated[
         str, doc("topic of the RegisteredScan messages (deskewed scan + pose, one per scan)", min_length=1)
     ] = "scan.registered"

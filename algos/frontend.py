@@ -1,0 +1,101 @@
+"""A robust front end for laser-only odometry: a correlative search when the ICP fit is doubtful.
+
+Why (issue 16, item 3): without wheel odometry every first guess comes from the constant-velocity
+model. At the start of a fast turn that model is wrong by as much as the turn itself (the robot was
+driving straight a moment ago), and ICP, a local method, converges to whatever minimum is nearest:
+a wall one slot over, a corridor rotated by a few degrees. A few such matches per log are most of
+the laser-only error on the CARMEN benchmark (aces 2.66 m, fr079 2.89 m mean relation error).
+
+What: after ICP, a *doubt test* (the match failed, explains few of its points, is degenerate, moved
+the guess far, or the guess or the result turn faster than a threshold). When it fires, the
+multi-resolution correlative matcher (:mod:`algos.correlative`) searches a window around the prior
+(± ``window_xy``, ± ``window_yaw``) against the local keyframe map's points, exhaustively in
+effect, and ICP refines its best pose. Whichever of the two ICP results explains the scan better
+(the ICP score: fraction of points within ``score_distance`` of a line) is kept; the correlative one
+must win by ``margin``, so a tie keeps the plain match.
+
+The score grid of the local map is built once per map (the map changes at keyframes, the doubt
+test fires far more rarely), so a search costs the rotations of the scan and the bounded lookups.
+
+Pure numpy (algos/).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from algos import correlative, se2
+from algos.icp import IcpResult
+
+
+@dataclass(frozen=True)
+class FrontEndParams:
+    """No defaults here: they live in the ``[odometry]`` settings (``frontend_*``)."""
+
+    #: off = the odometry is exactly the plain ICP one
+    enabled: bool
+    #: doubt when the match explains fewer of its points than this (0..1) ...
+    doubt_score: float
+    #: ... or moved its first guess farther than this (m) / turned it more than this (rad) ...
+    doubt_correction_xy: float
+    doubt_correction_yaw: float
+    #: ... or the guess or the result turns faster than this (rad/s; 0 = not a reason) ...
+    doubt_turn_rate: float
+    #: ... or is degenerate (when this is True)
+    doubt_degenerate: bool
+    #: the correlative ICP result replaces the plain one only when its score is this much higher
+    margin: float
+    #: the correlative search's best must score at least this (grid score, 0..1) to be refined
+    min_search_score: float
+    #: only scan points nearer than this (m) enter the search (0 = all): far points make the yaw
+    #: step tiny (one cell at the farthest point) and so the search slow, and add little
+    search_range: float
+    #: the search window and grid (see :class:`algos.correlative.CorrelativeParams`)
+    search: correlative.CorrelativeParams
+
+
+def doubtful(res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm: FrontEndParams) -> bool:
+    """Is the ICP result ``res`` (from ``guess``; ``pose`` is the previous scan's) doubtful?"""
+    if not res.ok or res.score < prm.doubt_score:
+        return True
+    if prm.doubt_degenerate and res.degenerate:
+        return True
+    d = se2.between(guess, res.pose)
+    if math.hypot(d[0], d[1]) > prm.doubt_correction_xy or abs(d[2]) > prm.doubt_correction_yaw:
+        return True
+    if prm.doubt_turn_rate > 0.0 and dt > 0.0:
+        turn = max(abs(float(se2.between(pose, guess)[2])), abs(float(se2.between(pose, res.pose)[2])))
+        if turn / dt > prm.doubt_turn_rate:
+            return True
+    return False
+
+
+class CorrelativeSearch:
+    """The search against one local map, its score grid cached until the map changes."""
+
+    def __init__(self, params: FrontEndParams) -> None:
+        self.params = params
+        self._key: Optional[int] = None
+        self._grid: Optional[correlative.ScoreGrid] = None
+
+    def search(self, map_points: np.ndarray, key: int, q: np.ndarray, guess: np.ndarray) -> correlative.CorrelativeResult:
+        """Best pose of ``q`` (scan frame) on ``map_points`` (odom frame) around ``guess``; ``key``
+        identifies the map (a new key rebuilds the grid)."""
+        prm = self.params
+        if self._grid is None or key != self._key:
+            s = prm.search
+            self._grid = correlative.ScoreGrid(map_points, s.resolution, s.window_xy + 1.0, s.levels)
+            self._key = key
+        pts = q
+        if prm.search_range > 0.0:
+            near = np.hypot(q[:, 0], q[:, 1]) < prm.search_range
+            if np.count_nonzero(near) >= 10:
+                pts = q[near]
+        return correlative.match(map_points, pts, guess, prm.search, grid=self._grid)
+
+
+__all__ = ["CorrelativeSearch", "FrontEndParams", "doubtful"]
