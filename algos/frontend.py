@@ -7,7 +7,8 @@ a wall one slot over, a corridor rotated by a few degrees. A few such matches pe
 the laser-only error on the CARMEN benchmark (aces 2.66 m, fr079 2.89 m mean relation error).
 
 What: after ICP, a *doubt test* (the match failed, explains few of its points, is degenerate, moved
-the guess far, or the guess or the result turn faster than a threshold). When it fires, the
+the guess far, or the guess or the result turn faster than a threshold, or the scan follows a gap
+in the log: aces has one of 3 s, across which the robot turned by some 80 deg). When it fires, the
 multi-resolution correlative matcher (:mod:`algos.correlative`) searches a window around the prior
 (± ``window_xy``, ± ``window_yaw``) against the local keyframe map's points, exhaustively in
 effect, and ICP refines its best pose. Whichever of the two ICP results explains the scan better
@@ -23,7 +24,7 @@ Pure numpy (algos/).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
@@ -56,10 +57,18 @@ class FrontEndParams:
     search_range: float
     #: the search window and grid (see :class:`algos.correlative.CorrelativeParams`)
     search: correlative.CorrelativeParams
+    #: after a gap between scans longer than this (s; 0 = no special case) every match is doubtful
+    #: and the search is centred on the previous pose ("no motion": the constant-velocity model
+    #: extrapolated over seconds is anywhere) with the wider ``gap_window_xy`` / ``gap_window_yaw``
+    gap: float
+    gap_window_xy: float
+    gap_window_yaw: float
 
 
 def doubtful(res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm: FrontEndParams) -> bool:
     """Is the ICP result ``res`` (from ``guess``; ``pose`` is the previous scan's) doubtful?"""
+    if after_gap(dt, prm):
+        return True
     if not res.ok or res.score < prm.doubt_score:
         return True
     if prm.doubt_degenerate and res.degenerate:
@@ -74,6 +83,11 @@ def doubtful(res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm
     return False
 
 
+def after_gap(dt: float, prm: FrontEndParams) -> bool:
+    """Does a scan interval of ``dt`` s count as a gap (the wide search from the previous pose)?"""
+    return prm.gap > 0.0 and dt > prm.gap
+
+
 class CorrelativeSearch:
     """The search against one local map, its score grid cached until the map changes."""
 
@@ -82,20 +96,25 @@ class CorrelativeSearch:
         self._key: Optional[int] = None
         self._grid: Optional[correlative.ScoreGrid] = None
 
-    def search(self, map_points: np.ndarray, key: int, q: np.ndarray, guess: np.ndarray) -> correlative.CorrelativeResult:
-        """Best pose of ``q`` (scan frame) on ``map_points`` (odom frame) around ``guess``; ``key``
-        identifies the map (a new key rebuilds the grid)."""
+    def search(
+        self, map_points: np.ndarray, key: int, q: np.ndarray, guess: np.ndarray, gap: bool = False,
+    ) -> correlative.CorrelativeResult:
+        """Best pose of ``q`` (scan frame) on ``map_points`` (odom frame) around ``guess`` (the gap
+        window when ``gap``); ``key`` identifies the map (a new key rebuilds the grid)."""
         prm = self.params
+        s = prm.search
         if self._grid is None or key != self._key:
-            s = prm.search
-            self._grid = correlative.ScoreGrid(map_points, s.resolution, s.window_xy + 1.0, s.levels)
+            margin = max(s.window_xy, prm.gap_window_xy) + 1.0
+            self._grid = correlative.ScoreGrid(map_points, s.resolution, margin, s.levels)
             self._key = key
+        if gap:
+            s = replace(s, window_xy=prm.gap_window_xy, window_yaw=prm.gap_window_yaw)
         pts = q
         if prm.search_range > 0.0:
             near = np.hypot(q[:, 0], q[:, 1]) < prm.search_range
             if np.count_nonzero(near) >= 10:
                 pts = q[near]
-        return correlative.match(map_points, pts, guess, prm.search, grid=self._grid)
+        return correlative.match(map_points, pts, guess, s, grid=self._grid)
 
 
-__all__ = ["CorrelativeSearch", "FrontEndParams", "doubtful"]
+__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful"]

@@ -36,7 +36,7 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
-from algos.frontend import CorrelativeSearch, FrontEndParams, doubtful
+from algos.frontend import CorrelativeSearch, FrontEndParams, after_gap, doubtful
 from algos.icp import IcpParams, IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -329,7 +329,8 @@ class LaserOdometry:
         self.counters["frontend_doubts"] += 1
         ref = self.reference
         assert ref is not None
-        c = self.searcher.search(ref.points, self._map_version, q, guess)
+        gap = after_gap(dt, fe)
+        c = self.searcher.search(ref.points, self._map_version, q, self.pose if gap else guess, gap)
         if c.score < fe.min_search_score:
             return res, prior, runs
         self.counters["frontend_searches"] += 1

@@ -260,6 +260,15 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     frontend_search_max_points: Annotated[
         int, doc("correlative search: at most this many scan points", ge=10)
     ] = 200
+    frontend_gap: Annotated[
+        float,
+        doc("after a longer gap between scans the match is always doubted and searched from the previous "
+            "pose in the wider window below (0 = no special case)", "s", ge=0),
+    ] = 1.0
+    frontend_gap_window_xy: Annotated[float, doc("correlative search after a gap: +- this", "m", gt=0)] = 1.0
+    frontend_gap_window_yaw: Annotated[
+        float, doc("correlative search after a gap: +- this turn", "rad", gt=0, le=math.pi)
+    ] = math.pi
     publish_topic: Annotated[
         str, doc("topic of the RegisteredScan messages (deskewed scan + pose, one per scan)", min_length=1)
     ] = "scan.registered"
