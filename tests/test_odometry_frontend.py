@@ -67,3 +67,22 @@ def test_pipeline_status_counts_doubts_and_kept_results() -> None:
     assert pe is not None and pe.prior == "correlative"
     c = pipe.status()["odometry"]
     assert c["frontend_doubts"] == 1 and c["frontend_searches"] == 1 and c["frontend_kept"] == 1
+
+
+def test_after_a_gap_the_wide_search_finds_a_large_turn() -> None:
+    """aces has a 3 s gap across which the robot turned by ~80 deg: beyond the normal window."""
+    world = room_world()
+    base = pp.odometry()
+    out = {}
+    for gap in (0.0, 1.0):
+        fe = replace(base.frontend, enabled=True, gap=gap)
+        odo = LaserOdometry(replace(base, frontend=fe), initial_pose=(0.0, 0.0, 0.0))
+        p = np.array([0.0, 0.0, 0.0])
+        for k in range(5):
+            odo.update(10.0 + 0.1 * k, scan_at(world, p, noise=0.005, seed=k))
+        truth = se2.compose(p, (0.3, 0.1, math.radians(80.0)))
+        est = odo.update(13.5, scan_at(world, truth, noise=0.005, seed=9))
+        d = se2.between(truth, est.pose)
+        out[gap] = (math.hypot(d[0], d[1]), abs(d[2]))
+    assert out[0.0][1] > math.radians(20.0), out  # the normal window (± 25 deg) cannot reach it
+    assert out[1.0][0] < 0.03 and out[1.0][1] < math.radians(0.5), out
