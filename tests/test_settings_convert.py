@@ -202,6 +202,19 @@ def _has_default(f: dataclasses.Field) -> bool:
     return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
 
 
+def _prefixed(tp: type, prefix: str) -> Set[str]:
+    """Settings fields a nested parameter dataclass takes by prefix (a dataclass in it: its prefix too)."""
+    hints = get_type_hints(tp)
+    out: Set[str] = set()
+    for g in dataclasses.fields(tp):
+        h = hints[g.name]
+        if isinstance(h, type) and dataclasses.is_dataclass(h):
+            out |= _prefixed(h, prefix + g.name + "_")
+        else:
+            out.add(prefix + g.name)
+    return out
+
+
 def _taken(pair: Pair) -> Set[str]:
     """Settings fields the parameter class takes (nested dataclasses: the sub-struct or prefix)."""
     hints = get_type_hints(pair.params)
@@ -213,7 +226,7 @@ def _taken(pair: Pair) -> Set[str]:
         key = pair.names.get(f.name, pair.prefix + f.name)
         tp = hints[f.name]
         if isinstance(tp, type) and dataclasses.is_dataclass(tp) and key not in sfields:
-            sub = {key + "_" + g.name for g in dataclasses.fields(tp)}
+            sub = _prefixed(tp, key + "_")
             assert sub <= set(sfields), f"{pair.params.__name__}.{f.name}: no settings {sorted(sub - set(sfields))}"
             out |= sub
         else:
