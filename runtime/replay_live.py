@@ -168,7 +168,8 @@ async def replay_through_app(
     extra_feeders: Optional[Dict[str, Callable[[App], Callable[[bytes, float, str], None]]]] = None,
 ) -> Dict[str, Any]:
     """Run ``records`` through an App built from ``cfg`` in replay mode; returns a summary dict
-    with the saved session folder (``map.path``), counters and the final status. ``on_app(app)`` is
+    with the saved session folder (``map.path``; the 3D task's in ``lio.session``), counters and the
+    final status. ``on_app(app)`` is
     called before the App starts (tests subscribe to topics there). ``extra_feeders`` maps a record's
     device name to ``make(app) -> feed`` for inputs that are not a configured device (a ROS bag's
     messages, decoded and published by :mod:`runtime.bagsource`)."""
@@ -222,6 +223,9 @@ async def replay_through_app(
     if task:
         await task[0]
     summary["exit_code"] = rc
+    lio = app.status_providers.get("lio")
+    if lio is not None:  # the 3D task saved its session at shutdown (runtime.tasks.lio): its folder
+        summary["lio"] = lio()
     summary["problems"] = problems
     return summary
 

@@ -54,8 +54,9 @@ def _quat_to_R(q: np.ndarray) -> np.ndarray:
     ], 1)
 
 
-def _R_to_quat(R: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) with w >= 0, by Shepperd's method (largest diagonal term first)."""
+def rotations_to_quat(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) with w >= 0 of each rotation matrix of ``R`` (N, 3, 3), by Shepperd's method
+    (largest diagonal term first). Public: the 3D task's ``odom.lio`` message uses it too."""
     n = R.shape[0]
     q = np.empty((n, 4))
     tr = np.trace(R, axis1=1, axis2=2)
@@ -123,7 +124,7 @@ def encode_tum3d(stamps: np.ndarray, poses: np.ndarray) -> bytes:
     buf = io.StringIO()
     buf.write("# timestamp x y z qx qy qz qw\n")
     if st.size:
-        cols = np.column_stack([st, T[:, :3, 3], _R_to_quat(T[:, :3, :3])])
+        cols = np.column_stack([st, T[:, :3, 3], rotations_to_quat(T[:, :3, :3])])
         np.savetxt(buf, cols, fmt="%.6f %.6f %.6f %.6f %.9f %.9f %.9f %.9f")
     return buf.getvalue().encode()
 
@@ -137,4 +138,5 @@ def encode_kitti(poses: np.ndarray) -> bytes:
     return buf.getvalue().encode()
 
 
-__all__ = ["encode_kitti", "encode_tum3d", "is_kitti", "read_kitti", "read_rows", "read_times", "read_tum3d"]
+__all__ = ["encode_kitti", "encode_tum3d", "is_kitti", "read_kitti", "read_rows", "read_times", "read_tum3d",
+           "rotations_to_quat"]

@@ -445,10 +445,11 @@ def _replay_live_input(args: argparse.Namespace, path: Path) -> Optional[int]:
     print("scout replay: " + summary_line(summary), file=sys.stderr)
     for p in summary.get("problems", []):
         print(f"scout replay: {p}", file=sys.stderr)
-    if not m.get("path"):
+    saved = [p for p in (m.get("path"), (summary.get("lio") or {}).get("session")) if p]  # 2D, then the 3D task's
+    if not saved:
         print("scout replay: no session was saved", file=sys.stderr)
         return 1
-    print(m["path"])
+    print("\n".join(saved))
     return 0 if not summary.get("problems") else 1
 
 

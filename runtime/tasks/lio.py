@@ -15,6 +15,16 @@ event loop (and the safety chain on it) never waits for a registration:
    the prior; :class:`runtime.pipeline3d.Pipeline3D` registers the frame and grows the cloud and the
    height-band grid.
 
+After each processed frame the pose is published on ``odom.lio`` (:data:`TOPIC`): an
+:class:`runtime.messages.Odometry` with the 6x6 covariance, the last motion's body-frame velocity and
+rotation rate, and ``keyframe``; its ``stamp`` is the frame's reference time (the last point's).
+
+Replay (``scout replay`` of a recording or a pcap): the task reads no clock (every time it uses is a
+message's), keeps ``imu.livox`` drained between frames and reports itself busy while a frame is in
+hand (``app.idle_checks``), so the replay feeds the next record only after the registration; and
+there every cloud is queued (policy ``all``), not latest-wins, so a slow host cannot skip a frame and
+two replays of one input give the same trajectory.
+
 At shutdown the session is saved (``cloud.pcd``, ``trajectory.tum`` in 3D, ``map.pgm``/``map.yaml``,
 ``map.png``, ``session.json``) in a new folder under ``[mapping] maps_dir``; the status section
 ``lio`` names it (``scout demo --profile handheld-3d`` scores it against the simulator).
@@ -33,8 +43,10 @@ import numpy as np
 
 from algos import se3
 from algos.deskew3d import deskew, gravity_start, gyro_orientations, motion_rates
+from algos.odometry3d import Frame3D
 from drivers.formats import atomic
-from runtime.messages import ImuSample, PointCloud
+from drivers.formats.poses3d import rotations_to_quat
+from runtime.messages import ImuSample, Odometry, PointCloud
 from runtime.pipeline3d import Pipeline3D
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
 
@@ -43,9 +55,15 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger("scout.lio")
 
-#: IMU samples held between two processed frames: 4 s at the Mid-360's 200 Hz, far more than a
-#: registration takes (the IMU is drained before each frame), so no sample is lost to a slow frame.
+#: The IMU mailbox: emptied into the loop's hold as samples arrive (4 s at the Mid-360's 200 Hz).
 IMU_DEPTH = 800
+
+#: IMU samples the runner keeps (and the loop holds while a frame registers): 20 s at 200 Hz, more
+#: than the longest registration seen on a loaded 2-core host (6 s), so none is lost to a slow frame.
+IMU_WINDOW = 4000
+
+#: The topic of the 3D pose, one Odometry message per processed frame.
+TOPIC = "odom.lio"
 
 
 class LioRunner:
@@ -54,7 +72,7 @@ class LioRunner:
     def __init__(self, lio: Any, mapping: Any) -> None:
         self.lio = lio
         self.mapping = mapping
-        self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=4000)
+        self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=IMU_WINDOW)
         self.bias: Optional[np.ndarray] = None
         self.pipe: Optional[Pipeline3D] = None
         self.prev_ref: Optional[float] = None
@@ -62,6 +80,8 @@ class LioRunner:
                                          "waiting_still": 0}
         self.session: str = ""
         self.last_cpu_ms = 0.0
+        #: True from taking a cloud until its result is published (the replay waits on it).
+        self.busy = False
 
     def add_imu(self, m: ImuSample) -> None:
         self.imu.append((float(m.stamp), np.asarray(m.gyro, dtype=np.float64), np.asarray(m.accel, dtype=np.float64)))
@@ -77,14 +97,14 @@ class LioRunner:
             return None
         return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
-    def process(self, cloud: PointCloud) -> None:
-        """Deskew and register one frame (worker thread)."""
+    def process(self, cloud: PointCloud) -> Optional[Frame3D]:
+        """Deskew and register one frame (worker thread); None while waiting for the still start."""
         if self.pipe is None:
             if not self.lio.use_imu:
                 self.pipe, self.bias = Pipeline3D(self.lio, self.mapping), np.zeros(3)
             else:
                 self.counters["waiting_still"] += 1
-                return
+                return None
         c0 = time.process_time()
         xyz = np.asarray(cloud.xyz, dtype=np.float64)
         ts = float(cloud.stamp) + np.asarray(cloud.time_offsets, dtype=np.float64)
@@ -105,10 +125,32 @@ class LioRunner:
             if span is not None:
                 R = gyro_orientations(span[0], span[1], self.bias)
                 imu_rot = _between(span[0], R, self.prev_ref, t_ref)
-        self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot)
+        f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot)
         self.prev_ref = t_ref
         self.counters["frames"] += 1
         self.last_cpu_ms = (time.process_time() - c0) * 1000.0
+        return f
+
+    def message(self, f: Frame3D, cloud: PointCloud) -> Odometry:
+        """The ``odom.lio`` message of frame ``f``: pose in the gravity-aligned start frame
+        (``odom``), covariance 6x6 in ROS order (x y z, then rotations about x y z: the registration's
+        world-frame perturbation, which is ROS's parent-frame pose covariance), velocities in the
+        body frame from the last frame-to-frame motion."""
+        assert self.pipe is not None
+        odo = self.pipe.run.odometry
+        dt = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
+        v, w = motion_rates(odo.delta, dt)
+        q = rotations_to_quat(f.pose[None, :3, :3])[0]
+        return Odometry(stamp=f.stamp, recv=cloud.recv, frame_id="odom", child_frame_id=cloud.frame_id,
+                        position=(float(f.pose[0, 3]), float(f.pose[1, 3]), float(f.pose[2, 3])),
+                        orientation=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                        linear_velocity=(float(v[0]), float(v[1]), float(v[2])),
+                        angular_velocity=(float(w[0]), float(w[1]), float(w[2])),
+                        covariance=np.array(f.covariance, dtype=np.float64), keyframe=bool(f.keyframe))
+
+    def idle(self) -> bool:
+        """For replay: no frame in hand."""
+        return not self.busy
 
     def save(self, maps_dir: str) -> str:
         """Write the session (worker thread); the folder, or "" when nothing was processed."""
@@ -143,19 +185,41 @@ def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
 
 
 async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: TaskState) -> None:
-    clouds = app.bus.subscribe("cloud", "lio", depth=1, policy="latest")
+    # Live: a mailbox of one, latest wins (the odometry keeps up at the rate it can). Replay: every
+    # cloud queued, so the result does not depend on how fast the host registers.
+    if app.replay:
+        clouds = app.bus.subscribe("cloud", "lio", depth=app.cfg.bus.event_depth, policy="all")
+    else:
+        clouds = app.bus.subscribe("cloud", "lio", depth=1, policy="latest")
     imus = app.bus.subscribe("imu.livox", "lio-imu", depth=IMU_DEPTH, policy="all")
+    held: Deque[ImuSample] = collections.deque(maxlen=IMU_WINDOW)
     loop = asyncio.get_running_loop()
+
+    async def hold_imu() -> None:
+        # Keeps the IMU mailbox empty between frames (the replay sees it drained). Only the loop
+        # thread touches ``held``; the runner's window is filled from it while no frame is on the worker.
+        while True:
+            held.append(await imus.get())
+
+    holder = asyncio.ensure_future(hold_imu())
     try:
         while True:
             cloud = await clouds.get()
-            for m in imus.drain():
-                runner.add_imu(m)
-            runner.counters["skipped"] = clouds.dropped
-            t0 = time.perf_counter()
-            await loop.run_in_executor(pool, runner.process, cloud)
-            state.step(time.perf_counter() - t0)
+            runner.busy = True
+            try:
+                held.extend(imus.drain())
+                while held:
+                    runner.add_imu(held.popleft())
+                runner.counters["skipped"] = clouds.dropped
+                t0 = time.perf_counter()
+                f = await loop.run_in_executor(pool, runner.process, cloud)
+                if f is not None:
+                    app.bus.publish(TOPIC, runner.message(f, cloud))
+                state.step(time.perf_counter() - t0)
+            finally:
+                runner.busy = False
     finally:
+        holder.cancel()
         clouds.close()
         imus.close()
 
@@ -167,6 +231,7 @@ def build(app: "App") -> List[TaskSpec]:
     runner = LioRunner(c, app.cfg.mapping)
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
     app.status_providers["lio"] = runner.snapshot
+    app.idle_checks.append(runner.idle)
     app.summary_providers["lio"] = lambda: f"lio {runner.counters['frames']} frames, {runner.counters['skipped']} skipped"
 
     async def shutdown() -> None:
