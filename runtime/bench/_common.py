@@ -366,8 +366,10 @@ def real_device_tables(ep: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
     return out
 
 
-def rover_real_config(tmp: Path, ep: Dict[str, Any], mapping: bool = True, loop: str = "auto") -> Any:
-    """The rover demo profile's tasks with the real drivers against the twins process."""
+def rover_real_config(tmp: Path, ep: Dict[str, Any], mapping: bool = True, loop: str = "auto",
+                      lio: bool = False) -> Any:
+    """The rover demo profile's tasks with the real drivers against the twins process; ``lio``: with
+    the 3D odometry task on the Mid-360 (the profile's ``[lio]``, switched on, and the Mid-360's IMU)."""
     from runtime import config as config_mod
 
     data = profile_dict("rover")
@@ -380,6 +382,9 @@ def rover_real_config(tmp: Path, ep: Dict[str, Any], mapping: bool = True, loop:
     data.setdefault("obstacles", {})["sources"] = ["lidar"]
     if not mapping:
         data["mapping"]["enabled"] = False
+    if lio and "mid360" in data["devices"]:
+        data["lio"] = dict(data.get("lio", {}), enabled=True)
+        data["devices"]["mid360"]["imu"] = True
     return config_mod.parse(data, source="bench rover rig (twins in their own process)")
 
 

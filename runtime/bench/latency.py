@@ -80,6 +80,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--on", type=nonneg_float, default=0.6, help="pop-up obstacle present this long per period (s)")
     p.add_argument("--no-mid360", action="store_true", help="without the Mid-360 twin (its load is the point)")
     p.add_argument("--no-mapping", action="store_true", help="without a mapping session")
+    p.add_argument("--lio", action="store_true",
+                   help="with the 3D odometry task on the Mid-360 (the rover profile's [lio]; process twins only)")
     p.add_argument("--loop", default="auto", choices=("auto", "uvloop", "asyncio"), help="event loop")
     p.add_argument(
         "--twins",
@@ -133,6 +135,7 @@ class RoverRig:
         seed: int = 0,
         twins: str = "process",
         halts: int = 0,
+        lio: bool = False,
     ) -> None:
         if twins not in ("process", "inprocess"):
             raise ValueError(f"twins: {twins!r} (process or inprocess)")
@@ -141,6 +144,7 @@ class RoverRig:
         self.mid360 = mid360
         self.loop_kind = loop
         self.mapping = mapping
+        self.lio = lio
         self.period = period
         self.on = on
         #: > 0: world-fixed obstacles per lap that the scripted rover halts for, instead of the pop-up
@@ -304,7 +308,8 @@ class RoverRig:
             halts=self.halts,
             seed=self.seed,
         )
-        self.cfg = rover_real_config(self.tmp, self.twins.endpoints, mapping=self.mapping, loop=self.loop_kind)
+        self.cfg = rover_real_config(self.tmp, self.twins.endpoints, mapping=self.mapping, loop=self.loop_kind,
+                                     lio=self.lio)
 
     async def run(self, body: Callable[["RoverRig"], Awaitable[None]]) -> int:
         if self.twins_mode == "process":
@@ -396,6 +401,7 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         period=getattr(args, "period", 1.2),
         on=getattr(args, "on", 0.6),
         twins=getattr(args, "twins", "process"),
+        lio=getattr(args, "lio", False),
     )
     seconds = float(getattr(args, "seconds", 60.0))
     warmup = float(getattr(args, "warmup", 5.0))
@@ -443,6 +449,7 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         "rig": {
             "mid360": not getattr(args, "no_mid360", False),
             "mapping": not getattr(args, "no_mapping", False),
+            "lio": getattr(args, "lio", False),
             "popup_period_s": getattr(args, "period", 1.2),
             "popup_on_s": getattr(args, "on", 0.6),
             "twins": "in this process, on the runtime's loop (pessimistic)" if rig.twins_mode == "inprocess"
