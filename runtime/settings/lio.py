@@ -22,9 +22,6 @@ class LioSettings(Section, frozen=True, kw_only=True):
     use_imu: Annotated[bool, doc("live: gyro bias + level start from the first still_samples, IMU rotation prior")] = True
     deskew: Annotated[bool, doc("live: move every point to the frame's last point time (IMU, else last motion)")] = True
     still_samples: Annotated[int, doc("IMU samples at rest at start for the gyro bias and gravity", ge=10)] = 200
-    worker_nice: Annotated[
-        int, doc("live: nice increment of the registration thread (Linux), so the loop and the safety chain "
-                 "get a shared CPU first; 0 = the process's", ge=0, le=19)] = 10
     voxel_size: Annotated[float, doc("map voxel edge (the KISS-ICP voxel size)", "m", gt=0.01, le=10)] = 1.0
     frame_voxel_ratio: Annotated[
         float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5

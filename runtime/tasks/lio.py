@@ -35,8 +35,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
-import os
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
@@ -186,20 +184,6 @@ def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
     return se3.orthonormalize(T)[:3, :3]
 
 
-def _lower_priority(nice: int) -> None:
-    """The worker thread's initializer: raise its nice value by ``nice`` (Linux nice is per thread).
-    Why: on a 2-core board the registration (one core's worth while it runs) competes for the CPU
-    with the event loop; measured under ``scout bench latency --lio`` the safety chain's p99 doubled
-    while the loop itself never blocked (the loop waited for a CPU, not for the GIL)."""
-    if nice <= 0 or not hasattr(os, "setpriority"):
-        return
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-    except OSError as e:  # pragma: no cover - a platform without per-thread priorities
-        log.debug("lio worker priority unchanged: %s", e)
-
-
 async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: TaskState) -> None:
     # Live: a mailbox of one, latest wins (the odometry keeps up at the rate it can). Replay: every
     # cloud queued, so the result does not depend on how fast the host registers.
@@ -245,8 +229,7 @@ def build(app: "App") -> List[TaskSpec]:
     if not c.enabled:
         return []
     runner = LioRunner(c, app.cfg.mapping)
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio", initializer=_lower_priority,
-                              initargs=(c.worker_nice,))
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
     app.status_providers["lio"] = runner.snapshot
     app.idle_checks.append(runner.idle)
     app.summary_providers["lio"] = lambda: f"lio {runner.counters['frames']} frames, {runner.counters['skipped']} skipped"
