@@ -34,7 +34,7 @@ POINT_PORTS, IMU_PORTS = (56300, 56301), (56400, 56401)
 SECONDS = 3.2
 STILL = 1.2
 
-CONFIG = f"""
+CONFIG_TEMPLATE = f"""
 profile = "test-lio-replay"
 [devices.mid360]
 type = "livox"
@@ -50,7 +50,11 @@ max_range = 40.0
 map_distance = 40.0
 grid_z_min = -0.9
 grid_z_max = 0.3
+worker = "{{worker}}"
 """
+
+
+CONFIG = CONFIG_TEMPLATE.format(worker="thread")
 
 
 class Walk:
@@ -93,8 +97,8 @@ def datagrams() -> List[Tuple[float, int, int, bytes]]:
     return _datagrams()
 
 
-def _cfg() -> Any:
-    return config_mod.parse(config_mod.tomllib.loads(CONFIG), source="test")
+def _cfg(worker: str = "thread") -> Any:
+    return config_mod.parse(config_mod.tomllib.loads(CONFIG_TEMPLATE.format(worker=worker)), source="test")
 
 
 def _session(summary: Dict[str, Any]) -> Path:
@@ -149,3 +153,17 @@ def test_recording_replays_and_publishes_the_pose(tmp_path: Path, datagrams) -> 
     q = np.asarray(last.orientation)
     assert abs(np.linalg.norm(q) - 1.0) < 1e-9
     assert [m.stamp for m in got] == sorted(m.stamp for m in got)
+
+
+def test_process_worker_gives_the_thread_workers_trajectory(tmp_path: Path, datagrams) -> None:
+    """``[lio] worker = "process"`` (no interpreter lock shared with the loop): the same frames, the
+    same arithmetic, so the same trajectory as the thread worker, and the session saved by the child."""
+    pcap = tmp_path / "mid360.pcap"
+    with PcapWriter(str(pcap)) as w:
+        for recv, sport, dport, payload in datagrams:
+            w.write_udp(recv, SENSOR, sport, HOST, dport, payload)
+    out = {}
+    for worker in ("thread", "process"):
+        folder = _session(replay_file(pcap, _cfg(worker), tmp_path / worker, log_setup=False))
+        out[worker] = (folder / "trajectory.tum").read_bytes()
+    assert out["thread"] == out["process"]

@@ -367,9 +367,10 @@ def real_device_tables(ep: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
 
 
 def rover_real_config(tmp: Path, ep: Dict[str, Any], mapping: bool = True, loop: str = "auto",
-                      lio: bool = False) -> Any:
-    """The rover demo profile's tasks with the real drivers against the twins process; ``lio``: with
-    the 3D odometry task on the Mid-360 (the profile's ``[lio]``, switched on, and the Mid-360's IMU)."""
+                      lio: str = "") -> Any:
+    """The rover demo profile's tasks with the real drivers against the twins process; ``lio``
+    ("thread" or "process", the ``[lio] worker``): with the 3D odometry task on the Mid-360 (the
+    profile's ``[lio]``, switched on, and the Mid-360's IMU)."""
     from runtime import config as config_mod
 
     data = profile_dict("rover")
@@ -383,7 +384,7 @@ def rover_real_config(tmp: Path, ep: Dict[str, Any], mapping: bool = True, loop:
     if not mapping:
         data["mapping"]["enabled"] = False
     if lio and "mid360" in data["devices"]:
-        data["lio"] = dict(data.get("lio", {}), enabled=True)
+        data["lio"] = dict(data.get("lio", {}), enabled=True, worker=lio)
         data["devices"]["mid360"]["imu"] = True
     return config_mod.parse(data, source="bench rover rig (twins in their own process)")
 

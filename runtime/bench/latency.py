@@ -80,8 +80,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--on", type=nonneg_float, default=0.6, help="pop-up obstacle present this long per period (s)")
     p.add_argument("--no-mid360", action="store_true", help="without the Mid-360 twin (its load is the point)")
     p.add_argument("--no-mapping", action="store_true", help="without a mapping session")
-    p.add_argument("--lio", action="store_true",
-                   help="with the 3D odometry task on the Mid-360 (the rover profile's [lio]; process twins only)")
+    p.add_argument("--lio", nargs="?", const="thread", default="", choices=("thread", "process"),
+                   help="with the 3D odometry task on the Mid-360 (the rover profile's [lio]; process twins "
+                        "only), its registration on a worker thread (default) or in a child process")
     p.add_argument("--loop", default="auto", choices=("auto", "uvloop", "asyncio"), help="event loop")
     p.add_argument(
         "--twins",
@@ -135,7 +136,7 @@ class RoverRig:
         seed: int = 0,
         twins: str = "process",
         halts: int = 0,
-        lio: bool = False,
+        lio: str = "",
     ) -> None:
         if twins not in ("process", "inprocess"):
             raise ValueError(f"twins: {twins!r} (process or inprocess)")
@@ -401,7 +402,7 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         period=getattr(args, "period", 1.2),
         on=getattr(args, "on", 0.6),
         twins=getattr(args, "twins", "process"),
-        lio=getattr(args, "lio", False),
+        lio=getattr(args, "lio", "") or "",
     )
     seconds = float(getattr(args, "seconds", 60.0))
     warmup = float(getattr(args, "warmup", 5.0))
@@ -449,7 +450,7 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
         "rig": {
             "mid360": not getattr(args, "no_mid360", False),
             "mapping": not getattr(args, "no_mapping", False),
-            "lio": getattr(args, "lio", False),
+            "lio": getattr(args, "lio", "") or "off",
             "popup_period_s": getattr(args, "period", 1.2),
             "popup_on_s": getattr(args, "on", 0.6),
             "twins": "in this process, on the runtime's loop (pessimistic)" if rig.twins_mode == "inprocess"

@@ -10,7 +10,7 @@ fewer iterations. ``voxel_size = 0.5`` gives ATE 0.073 m at about 3x the CPU.
 
 from __future__ import annotations
 
-from typing import Annotated, List
+from typing import Annotated, List, Literal
 
 from runtime.settings.base import Section, doc
 
@@ -22,6 +22,10 @@ class LioSettings(Section, frozen=True, kw_only=True):
     use_imu: Annotated[bool, doc("live: gyro bias + level start from the first still_samples, IMU rotation prior")] = True
     deskew: Annotated[bool, doc("live: move every point to the frame's last point time (IMU, else last motion)")] = True
     still_samples: Annotated[int, doc("IMU samples at rest at start for the gyro bias and gravity", ge=10)] = 200
+    worker: Annotated[
+        Literal["thread", "process"],
+        doc("live: register on a worker thread, or in a child process (no interpreter lock shared with the "
+            "loop and the safety chain)")] = "thread"
     voxel_size: Annotated[float, doc("map voxel edge (the KISS-ICP voxel size)", "m", gt=0.01, le=10)] = 1.0
     frame_voxel_ratio: Annotated[
         float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5

@@ -3,8 +3,9 @@
 Subscribes ``cloud`` (PointCloud, per-point times in ``time_offsets`` relative to ``stamp``) with a
 mailbox of one (latest wins: a frame that arrives while the previous one is still being registered
 replaces the waiting one; the replaced frames are counted as ``skipped``) and ``imu.livox``
-(ImuSample, every sample kept in a bounded window). Per processed frame, on a worker thread so the
-event loop (and the safety chain on it) never waits for a registration:
+(ImuSample, every sample kept in a bounded window). Per processed frame, on a worker so the event
+loop (and the safety chain on it) never waits for a registration (``[lio] worker``: a thread, which
+shares the interpreter lock with the loop, or a child process, which does not):
 
 1. the gyro bias and the level start come from the first ``still_samples`` IMU samples (the carrier
    holds still at start, as with the 2D handheld);
@@ -35,8 +36,9 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import multiprocessing
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -67,7 +69,8 @@ TOPIC = "odom.lio"
 
 
 class LioRunner:
-    """The task's state and its per-frame work (no asyncio here: it runs on a worker thread)."""
+    """The task's state and its per-frame work (no asyncio here: it runs on the worker thread or in
+    the worker process)."""
 
     def __init__(self, lio: Any, mapping: Any) -> None:
         self.lio = lio
@@ -80,8 +83,6 @@ class LioRunner:
                                          "waiting_still": 0}
         self.session: str = ""
         self.last_cpu_ms = 0.0
-        #: True from taking a cloud until its result is published (the replay waits on it).
-        self.busy = False
 
     def add_imu(self, m: ImuSample) -> None:
         self.imu.append((float(m.stamp), np.asarray(m.gyro, dtype=np.float64), np.asarray(m.accel, dtype=np.float64)))
@@ -148,12 +149,18 @@ class LioRunner:
                         angular_velocity=(float(w[0]), float(w[1]), float(w[2])),
                         covariance=np.array(f.covariance, dtype=np.float64), keyframe=bool(f.keyframe))
 
-    def idle(self) -> bool:
-        """For replay: no frame in hand."""
-        return not self.busy
+    def step(self, imus: List[ImuSample], cloud: PointCloud) -> Tuple[Optional[Odometry], Dict[str, Any]]:
+        """The worker's one call per frame: the IMU samples since the last, then the frame; the
+        ``odom.lio`` message (None while waiting for the still start) and the status snapshot."""
+        for m in imus:
+            self.add_imu(m)
+        f = self.process(cloud)
+        return (None if f is None else self.message(f, cloud)), self.snapshot()
 
-    def save(self, maps_dir: str) -> str:
-        """Write the session (worker thread); the folder, or "" when nothing was processed."""
+    def save(self, maps_dir: str, skipped: int = 0) -> str:
+        """Write the session (on the worker); the folder, or "" when nothing was processed.
+        ``skipped``: the frames the loop side replaced latest-wins (counted there)."""
+        self.counters["skipped"] = skipped
         if self.pipe is None or not self.pipe.run.odometry.poses:
             return ""
         folder = atomic.new_session_folder(maps_dir)
@@ -184,7 +191,55 @@ def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
     return se3.orthonormalize(T)[:3, :3]
 
 
-async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: TaskState) -> None:
+#: The runner of a ``worker = "process"`` child (one per child process, made by its initializer).
+_CHILD: Optional[LioRunner] = None
+
+
+def _child_init(lio: Any, mapping: Any) -> None:
+    global _CHILD
+    _CHILD = LioRunner(lio, mapping)
+
+
+def _child_step(imus: List[ImuSample], cloud: PointCloud) -> Tuple[Optional[Odometry], Dict[str, Any]]:
+    assert _CHILD is not None
+    return _CHILD.step(imus, cloud)
+
+
+def _child_save(maps_dir: str, skipped: int) -> str:
+    assert _CHILD is not None
+    return _CHILD.save(maps_dir, skipped)
+
+
+class LioTask:
+    """The loop side: the worker (a thread with the runner here, or a child process holding it), what
+    the status shows (the last snapshot the worker returned) and the replay's busy flag."""
+
+    def __init__(self, lio: Any, mapping: Any) -> None:
+        if lio.worker == "process":
+            # spawn: a fresh interpreter (forking a process with running threads and a loop is unsafe)
+            self.pool: Executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                      initializer=_child_init, initargs=(lio, mapping))
+            self.step_fn: Any = _child_step
+            self.save_fn: Any = _child_save
+        else:
+            runner = LioRunner(lio, mapping)
+            self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
+            self.step_fn, self.save_fn = runner.step, runner.save
+        self.snap: Dict[str, Any] = {"frames": 0}
+        self.skipped = 0
+        self.session = ""
+        #: True from taking a cloud until its result is published (the replay waits on it).
+        self.busy = False
+
+    def status(self) -> Dict[str, Any]:
+        return dict(self.snap, skipped=self.skipped, session=self.session or self.snap.get("session", ""))
+
+    def idle(self) -> bool:
+        """For replay: no frame in hand."""
+        return not self.busy
+
+
+async def _run(app: "App", task: LioTask, state: TaskState) -> None:
     # Live: a mailbox of one, latest wins (the odometry keeps up at the rate it can). Replay: every
     # cloud queued, so the result does not depend on how fast the host registers.
     if app.replay:
@@ -196,8 +251,8 @@ async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: T
     loop = asyncio.get_running_loop()
 
     async def hold_imu() -> None:
-        # Keeps the IMU mailbox empty between frames (the replay sees it drained). Only the loop
-        # thread touches ``held``; the runner's window is filled from it while no frame is on the worker.
+        # Keeps the IMU mailbox empty between frames (the replay sees it drained); the samples go to
+        # the worker with the next frame. Only the loop thread touches ``held``.
         while True:
             held.append(await imus.get())
 
@@ -205,19 +260,19 @@ async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: T
     try:
         while True:
             cloud = await clouds.get()
-            runner.busy = True
+            task.busy = True
             try:
                 held.extend(imus.drain())
-                while held:
-                    runner.add_imu(held.popleft())
-                runner.counters["skipped"] = clouds.dropped
+                batch = list(held)
+                held.clear()
+                task.skipped = clouds.dropped
                 t0 = time.perf_counter()
-                f = await loop.run_in_executor(pool, runner.process, cloud)
-                if f is not None:
-                    app.bus.publish(TOPIC, runner.message(f, cloud))
+                msg, task.snap = await loop.run_in_executor(task.pool, task.step_fn, batch, cloud)
+                if msg is not None:
+                    app.bus.publish(TOPIC, msg)
                 state.step(time.perf_counter() - t0)
             finally:
-                runner.busy = False
+                task.busy = False
     finally:
         holder.cancel()
         clouds.close()
@@ -228,20 +283,20 @@ def build(app: "App") -> List[TaskSpec]:
     c = app.cfg.lio
     if not c.enabled:
         return []
-    runner = LioRunner(c, app.cfg.mapping)
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
-    app.status_providers["lio"] = runner.snapshot
-    app.idle_checks.append(runner.idle)
-    app.summary_providers["lio"] = lambda: f"lio {runner.counters['frames']} frames, {runner.counters['skipped']} skipped"
+    task = LioTask(c, app.cfg.mapping)
+    app.status_providers["lio"] = task.status
+    app.idle_checks.append(task.idle)
+    app.summary_providers["lio"] = lambda: f"lio {task.snap.get('frames', 0)} frames, {task.skipped} skipped"
 
     async def shutdown() -> None:
         try:
-            path = await asyncio.get_running_loop().run_in_executor(pool, runner.save, app.cfg.mapping.maps_dir)
-            if path:
-                log.info("3D session saved in %s", path)
+            task.session = await asyncio.get_running_loop().run_in_executor(task.pool, task.save_fn,
+                                                                            app.cfg.mapping.maps_dir, task.skipped)
+            if task.session:
+                log.info("3D session saved in %s", task.session)
         except atomic.MapSaveError as e:
             log.error("3D session not saved: %s", e)
         finally:
-            pool.shutdown(wait=False)
+            task.pool.shutdown(wait=False)
 
-    return [TaskSpec("lio", lambda st: _run(app, runner, pool, st), order=ORDER_ALGO, on_shutdown=shutdown)]
+    return [TaskSpec("lio", lambda st: _run(app, task, st), order=ORDER_ALGO, on_shutdown=shutdown)]
