@@ -3,8 +3,9 @@
 Subscribes ``cloud`` (PointCloud, per-point times in ``time_offsets`` relative to ``stamp``) with a
 mailbox of one (latest wins: a frame that arrives while the previous one is still being registered
 replaces the waiting one; the replaced frames are counted as ``skipped``) and ``imu.livox``
-(ImuSample, every sample kept in a bounded window). Per processed frame, on a worker thread so the
-event loop (and the safety chain on it) never waits for a registration:
+(ImuSample, every sample kept in a bounded window). Per processed frame, on a worker so the event
+loop (and the safety chain on it) never waits for a registration (``[lio] worker``: a thread, which
+shares the interpreter lock with the loop, or a child process, which does not):
 
 1. the gyro bias and the level start come from the first ``still_samples`` IMU samples (the carrier
    holds still at start, as with the 2D handheld);
@@ -14,6 +15,16 @@ event loop (and the safety chain on it) never waits for a registration:
 3. the frame-to-frame rotation integrated from the gyro replaces the constant-velocity rotation in
    the prior; :class:`runtime.pipeline3d.Pipeline3D` registers the frame and grows the cloud and the
    height-band grid.
+
+After each processed frame the pose is published on ``odom.lio`` (:data:`TOPIC`): an
+:class:`runtime.messages.Odometry` with the 6x6 covariance, the last motion's body-frame velocity and
+rotation rate, and ``keyframe``; its ``stamp`` is the frame's reference time (the last point's).
+
+Replay (``scout replay`` of a recording or a pcap): the task reads no clock (every time it uses is a
+message's), keeps ``imu.livox`` drained between frames and reports itself busy while a frame is in
+hand (``app.idle_checks``), so the replay feeds the next record only after the registration; and
+there every cloud is queued (policy ``all``), not latest-wins, so a slow host cannot skip a frame and
+two replays of one input give the same trajectory.
 
 At shutdown the session is saved (``cloud.pcd``, ``trajectory.tum`` in 3D, ``map.pgm``/``map.yaml``,
 ``map.png``, ``session.json``) in a new folder under ``[mapping] maps_dir``; the status section
@@ -25,16 +36,19 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import multiprocessing
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from algos import se3
 from algos.deskew3d import deskew, gravity_start, gyro_orientations, motion_rates
+from algos.odometry3d import Frame3D
 from drivers.formats import atomic
-from runtime.messages import ImuSample, PointCloud
+from drivers.formats.poses3d import rotations_to_quat
+from runtime.messages import ImuSample, Odometry, PointCloud
 from runtime.pipeline3d import Pipeline3D
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
 
@@ -43,18 +57,25 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger("scout.lio")
 
-#: IMU samples held between two processed frames: 4 s at the Mid-360's 200 Hz, far more than a
-#: registration takes (the IMU is drained before each frame), so no sample is lost to a slow frame.
+#: The IMU mailbox: emptied into the loop's hold as samples arrive (4 s at the Mid-360's 200 Hz).
 IMU_DEPTH = 800
+
+#: IMU samples the runner keeps (and the loop holds while a frame registers): 20 s at 200 Hz, more
+#: than the longest registration seen on a loaded 2-core host (6 s), so none is lost to a slow frame.
+IMU_WINDOW = 4000
+
+#: The topic of the 3D pose, one Odometry message per processed frame.
+TOPIC = "odom.lio"
 
 
 class LioRunner:
-    """The task's state and its per-frame work (no asyncio here: it runs on a worker thread)."""
+    """The task's state and its per-frame work (no asyncio here: it runs on the worker thread or in
+    the worker process)."""
 
     def __init__(self, lio: Any, mapping: Any) -> None:
         self.lio = lio
         self.mapping = mapping
-        self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=4000)
+        self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=IMU_WINDOW)
         self.bias: Optional[np.ndarray] = None
         self.pipe: Optional[Pipeline3D] = None
         self.prev_ref: Optional[float] = None
@@ -77,14 +98,14 @@ class LioRunner:
             return None
         return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
-    def process(self, cloud: PointCloud) -> None:
-        """Deskew and register one frame (worker thread)."""
+    def process(self, cloud: PointCloud) -> Optional[Frame3D]:
+        """Deskew and register one frame (worker thread); None while waiting for the still start."""
         if self.pipe is None:
             if not self.lio.use_imu:
                 self.pipe, self.bias = Pipeline3D(self.lio, self.mapping), np.zeros(3)
             else:
                 self.counters["waiting_still"] += 1
-                return
+                return None
         c0 = time.process_time()
         xyz = np.asarray(cloud.xyz, dtype=np.float64)
         ts = float(cloud.stamp) + np.asarray(cloud.time_offsets, dtype=np.float64)
@@ -105,13 +126,41 @@ class LioRunner:
             if span is not None:
                 R = gyro_orientations(span[0], span[1], self.bias)
                 imu_rot = _between(span[0], R, self.prev_ref, t_ref)
-        self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot)
+        f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot)
         self.prev_ref = t_ref
         self.counters["frames"] += 1
         self.last_cpu_ms = (time.process_time() - c0) * 1000.0
+        return f
 
-    def save(self, maps_dir: str) -> str:
-        """Write the session (worker thread); the folder, or "" when nothing was processed."""
+    def message(self, f: Frame3D, cloud: PointCloud) -> Odometry:
+        """The ``odom.lio`` message of frame ``f``: pose in the gravity-aligned start frame
+        (``odom``), covariance 6x6 in ROS order (x y z, then rotations about x y z: the registration's
+        world-frame perturbation, which is ROS's parent-frame pose covariance), velocities in the
+        body frame from the last frame-to-frame motion."""
+        assert self.pipe is not None
+        odo = self.pipe.run.odometry
+        dt = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
+        v, w = motion_rates(odo.delta, dt)
+        q = rotations_to_quat(f.pose[None, :3, :3])[0]
+        return Odometry(stamp=f.stamp, recv=cloud.recv, frame_id="odom", child_frame_id=cloud.frame_id,
+                        position=(float(f.pose[0, 3]), float(f.pose[1, 3]), float(f.pose[2, 3])),
+                        orientation=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                        linear_velocity=(float(v[0]), float(v[1]), float(v[2])),
+                        angular_velocity=(float(w[0]), float(w[1]), float(w[2])),
+                        covariance=np.array(f.covariance, dtype=np.float64), keyframe=bool(f.keyframe))
+
+    def step(self, imus: List[ImuSample], cloud: PointCloud) -> Tuple[Optional[Odometry], Dict[str, Any]]:
+        """The worker's one call per frame: the IMU samples since the last, then the frame; the
+        ``odom.lio`` message (None while waiting for the still start) and the status snapshot."""
+        for m in imus:
+            self.add_imu(m)
+        f = self.process(cloud)
+        return (None if f is None else self.message(f, cloud)), self.snapshot()
+
+    def save(self, maps_dir: str, skipped: int = 0) -> str:
+        """Write the session (on the worker); the folder, or "" when nothing was processed.
+        ``skipped``: the frames the loop side replaced latest-wins (counted there)."""
+        self.counters["skipped"] = skipped
         if self.pipe is None or not self.pipe.run.odometry.poses:
             return ""
         folder = atomic.new_session_folder(maps_dir)
@@ -142,20 +191,90 @@ def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
     return se3.orthonormalize(T)[:3, :3]
 
 
-async def _run(app: "App", runner: LioRunner, pool: ThreadPoolExecutor, state: TaskState) -> None:
-    clouds = app.bus.subscribe("cloud", "lio", depth=1, policy="latest")
+#: The runner of a ``worker = "process"`` child (one per child process, made by its initializer).
+_CHILD: Optional[LioRunner] = None
+
+
+def _child_init(lio: Any, mapping: Any) -> None:
+    global _CHILD
+    _CHILD = LioRunner(lio, mapping)
+
+
+def _child_step(imus: List[ImuSample], cloud: PointCloud) -> Tuple[Optional[Odometry], Dict[str, Any]]:
+    assert _CHILD is not None
+    return _CHILD.step(imus, cloud)
+
+
+def _child_save(maps_dir: str, skipped: int) -> str:
+    assert _CHILD is not None
+    return _CHILD.save(maps_dir, skipped)
+
+
+class LioTask:
+    """The loop side: the worker (a thread with the runner here, or a child process holding it), what
+    the status shows (the last snapshot the worker returned) and the replay's busy flag."""
+
+    def __init__(self, lio: Any, mapping: Any) -> None:
+        if lio.worker == "process":
+            # spawn: a fresh interpreter (forking a process with running threads and a loop is unsafe)
+            self.pool: Executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                      initializer=_child_init, initargs=(lio, mapping))
+            self.step_fn: Any = _child_step
+            self.save_fn: Any = _child_save
+        else:
+            runner = LioRunner(lio, mapping)
+            self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
+            self.step_fn, self.save_fn = runner.step, runner.save
+        self.snap: Dict[str, Any] = {"frames": 0}
+        self.skipped = 0
+        self.session = ""
+        #: True from taking a cloud until its result is published (the replay waits on it).
+        self.busy = False
+
+    def status(self) -> Dict[str, Any]:
+        return dict(self.snap, skipped=self.skipped, session=self.session or self.snap.get("session", ""))
+
+    def idle(self) -> bool:
+        """For replay: no frame in hand."""
+        return not self.busy
+
+
+async def _run(app: "App", task: LioTask, state: TaskState) -> None:
+    # Live: a mailbox of one, latest wins (the odometry keeps up at the rate it can). Replay: every
+    # cloud queued, so the result does not depend on how fast the host registers.
+    if app.replay:
+        clouds = app.bus.subscribe("cloud", "lio", depth=app.cfg.bus.event_depth, policy="all")
+    else:
+        clouds = app.bus.subscribe("cloud", "lio", depth=1, policy="latest")
     imus = app.bus.subscribe("imu.livox", "lio-imu", depth=IMU_DEPTH, policy="all")
+    held: Deque[ImuSample] = collections.deque(maxlen=IMU_WINDOW)
     loop = asyncio.get_running_loop()
+
+    async def hold_imu() -> None:
+        # Keeps the IMU mailbox empty between frames (the replay sees it drained); the samples go to
+        # the worker with the next frame. Only the loop thread touches ``held``.
+        while True:
+            held.append(await imus.get())
+
+    holder = asyncio.ensure_future(hold_imu())
     try:
         while True:
             cloud = await clouds.get()
-            for m in imus.drain():
-                runner.add_imu(m)
-            runner.counters["skipped"] = clouds.dropped
-            t0 = time.perf_counter()
-            await loop.run_in_executor(pool, runner.process, cloud)
-            state.step(time.perf_counter() - t0)
+            task.busy = True
+            try:
+                held.extend(imus.drain())
+                batch = list(held)
+                held.clear()
+                task.skipped = clouds.dropped
+                t0 = time.perf_counter()
+                msg, task.snap = await loop.run_in_executor(task.pool, task.step_fn, batch, cloud)
+                if msg is not None:
+                    app.bus.publish(TOPIC, msg)
+                state.step(time.perf_counter() - t0)
+            finally:
+                task.busy = False
     finally:
+        holder.cancel()
         clouds.close()
         imus.close()
 
@@ -164,19 +283,20 @@ def build(app: "App") -> List[TaskSpec]:
     c = app.cfg.lio
     if not c.enabled:
         return []
-    runner = LioRunner(c, app.cfg.mapping)
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
-    app.status_providers["lio"] = runner.snapshot
-    app.summary_providers["lio"] = lambda: f"lio {runner.counters['frames']} frames, {runner.counters['skipped']} skipped"
+    task = LioTask(c, app.cfg.mapping)
+    app.status_providers["lio"] = task.status
+    app.idle_checks.append(task.idle)
+    app.summary_providers["lio"] = lambda: f"lio {task.snap.get('frames', 0)} frames, {task.skipped} skipped"
 
     async def shutdown() -> None:
         try:
-            path = await asyncio.get_running_loop().run_in_executor(pool, runner.save, app.cfg.mapping.maps_dir)
-            if path:
-                log.info("3D session saved in %s", path)
+            task.session = await asyncio.get_running_loop().run_in_executor(task.pool, task.save_fn,
+                                                                            app.cfg.mapping.maps_dir, task.skipped)
+            if task.session:
+                log.info("3D session saved in %s", task.session)
         except atomic.MapSaveError as e:
             log.error("3D session not saved: %s", e)
         finally:
-            pool.shutdown(wait=False)
+            task.pool.shutdown(wait=False)
 
-    return [TaskSpec("lio", lambda st: _run(app, runner, pool, st), order=ORDER_ALGO, on_shutdown=shutdown)]
+    return [TaskSpec("lio", lambda st: _run(app, task, st), order=ORDER_ALGO, on_shutdown=shutdown)]
