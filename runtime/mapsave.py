@@ -156,6 +156,18 @@ def _session_info(
     return info
 
 
+def _add_mcap(files: Dict[str, Content], info: Dict[str, Any], raster: MapRaster, traj: np.ndarray,
+              max_bytes: int, extras: Optional[SessionExtras]) -> None:
+    """session.mcap (the same map and path for Foxglove, plus ``extras``) into ``files``; when the map
+    alone is over ``max_bytes`` no file, and session.json says why."""
+    mc = session_mcap(raster.pgm, raster.origin, raster.resolution, traj, max_bytes, extras=extras)
+    if mc is not None:
+        files[SESSION_MCAP] = mc
+    else:
+        info["mcap"] = f"not written: the map alone is over mcap_max_bytes ({max_bytes})"
+    _pause()
+
+
 def save_session(
     folder: Union[str, os.PathLike],
     grid: OccupancyGrid,
@@ -212,14 +224,8 @@ def save_session(
     files[TRAJECTORY] = encode_tum(traj)
     files.update(extra_files or {})
     info = dict(meta or {})
-    if mcap_max_bytes > 0:  # session.mcap: the same map and path for Foxglove
-        mc = session_mcap(raster.pgm, raster.origin, raster.resolution, traj, mcap_max_bytes,
-                          extras=mcap_extras)
-        if mc is not None:
-            files[SESSION_MCAP] = mc
-        else:
-            info["mcap"] = f"not written: the map alone is over mcap_max_bytes ({mcap_max_bytes})"
-        _pause()
+    if mcap_max_bytes > 0:
+        _add_mcap(files, info, raster, traj, mcap_max_bytes, mcap_extras)
     info = _session_info(info, grid, raster, traj, occupied_thresh, free_thresh, timings)
     files[SESSION_JSON] = (json.dumps(_jsonable(info), indent=2, allow_nan=False) + "\n").encode()
     t4 = time.perf_counter()

@@ -509,6 +509,11 @@ async def measure(tmp: Path, args: argparse.Namespace) -> Dict[str, Any]:
     rc = await rig.run(body)
     if rig.problems:
         raise RuntimeError("; ".join(rig.problems))
+    return _result(args, rig, rc, out, viewer)
+
+
+def _result(args: argparse.Namespace, rig: RoverRig, rc: int, out: Dict[str, Any], viewer: str) -> Dict[str, Any]:
+    """The benchmark's figures: the window's measurements with the verdicts and the rig described."""
     lat = (out.get("latency_ms") or {}).get("chain", {}).get("p99")
     stall = (out.get("loop_stall_ms") or {}).get("p99")
     res: Dict[str, Any] = {
