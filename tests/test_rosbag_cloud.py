@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any, List, Tuple
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -189,3 +190,26 @@ def test_decode_speed(tmp_path: Path) -> None:
     assert c["clouds"] == 10 * len(clouds) and c["decode_errors"] == 0
     print(f"\nbag decode (mcap, PointCloud2 + Imu): {c['messages'] / dt:.0f} messages/s, "
           f"{c['points'] / dt / 1e6:.2f} M points/s ({c['messages']} messages, {c['points']} points, {dt:.3f} s CPU)")
+
+
+def test_pointcloud2_imu_bag_replays_through_the_3d_odometry(tmp_path: Path) -> None:
+    """Issue 18: a Mid-360 bag (PointCloud2 + Imu) replayed with ``[lio]`` on goes through the 3D
+    odometry and leaves its session (cloud.pcd, a 3D trajectory.tum, the height-band map)."""
+    clouds, imus = twin_messages()
+    ts = typestore(False)
+    bag_path = write_bag(tmp_path / "m", "mcap", to_ros(ts, clouds, imus, False), ts)
+    bag = bagsource.BagInput(bag_path, ScoutConfig().rosbag)
+    # the twin clip is 0.5 s: 50 still IMU samples (0.25 s at 200 Hz) for the bias and the level start
+    cfg = msgspec.convert({"lio": {"enabled": True, "still_samples": 50}}, ScoutConfig)
+    run_cfg = rl.prepare_config(cfg, tmp_path / "out", tmp_path)
+    summary = run_async(rl.replay_through_app(run_cfg, bag.records(),
+                                              extra_feeders={bagsource.DEVICE: lambda app: bag.feeder(app.bus.publish)}))
+    assert not summary["problems"], summary["problems"]
+    lio = summary.get("lio") or {}
+    folder = Path(lio.get("session") or "")
+    assert lio.get("session") and folder.is_dir(), lio
+    for name in ("cloud.pcd", "trajectory.tum", "map.pgm", "map.yaml"):
+        assert (folder / name).is_file(), name
+    rows = np.loadtxt(folder / "trajectory.tum", ndmin=2)
+    # one 3D pose per registered frame; the first frames go by while the still IMU samples gather
+    assert rows.shape[1] == 8 and rows.shape[0] == lio["frames"] >= 3, (rows.shape, lio)
