@@ -44,7 +44,9 @@ def read_rows(path: PathLike, width: Tuple[int, ...], what: str) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(len(rows), -1) if rows else np.zeros((0, width[0]))
 
 
-def _quat_to_R(q: np.ndarray) -> np.ndarray:
+def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(N, 3, 3)`` of quaternions ``(N, 4)`` (x, y, z, w), normalised first.
+    Public: the ROS bag reader turns /tf_static rotations into matrices with it too."""
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     return np.stack([
@@ -91,7 +93,7 @@ def _stack(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def read_tum3d(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
     """Stamps ``(N,)`` and poses ``(N, 4, 4)`` of a TUM file."""
     a = read_rows(path, (8,), "TUM")
-    return a[:, 0], _stack(_quat_to_R(a[:, 4:8]) if a.shape[0] else np.zeros((0, 3, 3)), a[:, 1:4])
+    return a[:, 0], _stack(quaternions_to_matrices(a[:, 4:8]) if a.shape[0] else np.zeros((0, 3, 3)), a[:, 1:4])
 
 
 def read_kitti(path: PathLike) -> np.ndarray:

@@ -27,6 +27,7 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 import numpy as np
 
 from runtime.messages import ImuSample, LaserScan, PointCloud
+from drivers.formats.poses3d import quaternions_to_matrices
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -346,16 +347,6 @@ def to_pointcloud(view: CloudView, recv: float, device: str = "rosbag",
                       tag=sel(view.tag), time_offsets=sel(view.time_offsets))
 
 
-def quat_matrix(q: Sequence[float]) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def chain(transforms: Sequence[Transform], target: str, source: str) -> Optional[Tuple[np.ndarray, np.ndarray]]:
     """(R, t) taking points in ``source`` into ``target`` through the static tree, or None when the
     two frames are not connected by parent links (walks up from ``source`` to ``target``)."""
@@ -368,7 +359,7 @@ def chain(transforms: Sequence[Transform], target: str, source: str) -> Optional
         if tr is None or frame in seen:
             return None
         seen.add(frame)
-        Rp = quat_matrix(tr.rotation)
+        Rp = quaternions_to_matrices(np.asarray([tr.rotation], dtype=np.float64))[0]
         R, t = Rp @ R, Rp @ t + np.asarray(tr.translation)
         frame = tr.parent
     return R, t

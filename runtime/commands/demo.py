@@ -27,6 +27,7 @@ from typing import Any, Dict, List, Optional
 import msgspec
 import numpy as np
 
+from drivers.formats.tum import encode_tum
 from runtime.commands.common import Progress, nonneg_int, positive_float
 
 NAME = "demo"
@@ -307,8 +308,8 @@ def _score(app: Any, result: Dict[str, Any]) -> Dict[str, Any]:
         sc = app.sim
         gt = sc.ground_truth(result["sim_duration_s"])
         world = np.column_stack([[sc.host_time(t) for t in gt[:, 0]], gt[:, 1:4]])
-        _write_tum(Path(session) / "ground_truth_world.tum", world)
-        _write_tum(gt_path, _in_map_frame(world, traj, sc))
+        (Path(session) / "ground_truth_world.tum").write_bytes(encode_tum(world))
+        gt_path.write_bytes(encode_tum(_in_map_frame(world, traj, sc)))
         out["ground_truth"] = str(gt_path)
         if traj.exists():
             try:
@@ -350,12 +351,6 @@ def _in_map_frame(world: Any, traj: Path, sc: Any) -> Any:
     world_from_map = se2.compose(true0, se2.inverse(ps[0]))
     poses = se2.compose(np.broadcast_to(se2.inverse(world_from_map), world[:, 1:4].shape), world[:, 1:4])
     return np.column_stack([world[:, 0], poses])
-
-
-def _write_tum(path: Path, rows: Any) -> None:
-    with open(path, "w") as f:
-        for t, x, y, yaw in rows:
-            f.write(f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}\n")
 
 
 def _ms(d: Any, key: str) -> str:
