@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Coroutine
 
@@ -32,23 +34,17 @@ async def eventually(cond: Callable[[], bool], timeout: float = 10.0, step: floa
 
     Tests on live sockets and ptys wait for the condition they check instead of sleeping a fixed time
     and then reading a counter: a loaded machine runs the twins late, never wrong."""
-    import asyncio
-    import time
-
     deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return bool(cond())
+    while time.monotonic() < deadline:
+        if cond():
+            return True
         await asyncio.sleep(step)
-    return True
+    return bool(cond())
 
 
 async def quiet(value: Callable[[], Any], settle: float = 0.3, timeout: float = 10.0) -> Any:
     """Wait until ``value()`` has not changed for ``settle`` s (``timeout`` s at most) and return it:
     "the stream has drained" for a receiver whose sender stopped."""
-    import asyncio
-    import time
-
     deadline = time.monotonic() + timeout
     last, since = value(), time.monotonic()
     while time.monotonic() < deadline:

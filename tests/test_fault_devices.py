@@ -39,16 +39,12 @@ from runtime.emulators.pty import PtyPort
 from runtime.emulators.wt61c import ScriptedMotion, Wt61cEmulator
 from runtime.messages import LaserScan, PointCloud
 from runtime.sim.world import World
-from tests.conftest import run_async
+from tests.conftest import eventually, run_async
 
 
 async def until(cond: Callable[[], bool], timeout: float = 5.0, step: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        await asyncio.sleep(step)
-    return cond()
+    """This file's default deadline for :func:`tests.conftest.eventually`."""
+    return await eventually(cond, timeout, step)
 
 
 def free_port() -> int:

@@ -13,7 +13,7 @@ import pytest
 
 from drivers import wit_i2c as w
 from runtime.messages import ImuSample
-from tests.conftest import run_async
+from tests.conftest import eventually, run_async
 
 G = 9.80665
 
@@ -107,12 +107,8 @@ def test_command_register_writes() -> None:
 
 
 async def until(cond: Callable[[], bool], timeout: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        await asyncio.sleep(0.005)
-    return cond()
+    """This file's default deadline for :func:`tests.conftest.eventually`."""
+    return await eventually(cond, timeout, 0.005)
 
 
 def test_transport_polls_skips_repeats_and_reconnects() -> None:

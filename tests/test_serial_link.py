@@ -12,16 +12,12 @@ import pytest
 
 from drivers.serial_link import SerialLink
 from runtime.emulators.pty import PtyPort
-from tests.conftest import run_async
+from tests.conftest import eventually, run_async
 
 
 async def until(cond: Callable[[], bool], timeout: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        await asyncio.sleep(0.005)
-    return cond()
+    """This file's default deadline for :func:`tests.conftest.eventually`."""
+    return await eventually(cond, timeout, 0.005)
 
 
 class Rig:

@@ -26,19 +26,15 @@ from runtime.devices.base import DeviceContext
 from runtime.emulators.pty import PtyPort
 from runtime.emulators.wt61c import Corruption, ScriptedMotion, SensorModel, Wt61cEmulator
 from runtime.messages import ImuSample
-from tests.conftest import REPO, run_async
+from tests.conftest import REPO, eventually, run_async
 
 G = 9.80665
 SCOUT = [sys.executable, "-m", "runtime.cli"]
 
 
 async def until(cond: Callable[[], bool], timeout: float = 4.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        await asyncio.sleep(0.01)
-    return cond()
+    """This file's default deadline for :func:`tests.conftest.eventually`."""
+    return await eventually(cond, timeout, 0.01)
 
 
 def make_ctx(run_dir: Path, port: str, **dev: Any) -> Tuple[App, DeviceContext]:
