@@ -43,6 +43,21 @@ def test_short_session_runs_every_stage() -> None:
     assert p["lakibeam"]["rejected_missing"] == 0 and p["lakibeam"]["rejected_partial"] <= 1
     assert res["rtf_cpu"] > 0 and res["verdict"] in ("pass", "FAIL")
     assert set(res["cpu_s_by_stage"]) == {"decode", "imu", "pipeline", "grid", "obstacles"}
+    # the per-stage budget table: the pipeline stage split into deskew, match and the rest, the
+    # parts adding up to the measured total (to rounding), each with its share
+    parts = dict(pipeline2d.stage_budget(res))
+    assert set(parts) == {"decode", "imu", "pipeline: deskew", "pipeline: match", "pipeline: other", "grid", "obstacles"}
+    assert parts["pipeline: match"] > 0 and parts["pipeline: deskew"] > 0
+    assert abs(sum(parts.values()) - res["cpu_ms_per_scan_total"]) < 0.05 * res["cpu_ms_per_scan_total"] + 0.01
+    ys = {"unit_ms": 0.25}
+    rows = pipeline2d.checks({**res, "yardstick": ys})
+    stage = [r for r in rows if r["figure"].strip().startswith("stage ")]
+    assert len(stage) == 7 and all(" u)" in r["figure"] and r["verdict"] == "INFO" for r in stage)
+    # with a yardstick the budget is judged in its units; the bare real-time factor is then a figure
+    by = {r["figure"]: r for r in rows}
+    assert by["real-time factor (CPU time)"]["verdict"] == "INFO"
+    assert by["CPU per scan, CSM-aces units"]["verdict"] in ("PASS", "FAIL")
+    assert pipeline2d.checks(res)[0]["verdict"] in ("PASS", "FAIL")  # without one: the 25x budget
 
 
 def test_session_longer_than_one_walk_has_no_pose_jump() -> None:

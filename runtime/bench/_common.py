@@ -547,7 +547,7 @@ def format_result(env: Dict[str, Any]) -> str:
     if ys and ys.get("unit_ms"):
         u = float(ys["unit_ms"])
         ms = [f"{c['figure']} {float(c['value']) / u:.3g}" for c in env.get("checks", [])
-              if c.get("unit") == "ms" and isinstance(c.get("value"), (int, float)) and math.isfinite(c["value"])]
+              if c.get("unit") == "ms" and not c.get("units_in_figure") and isinstance(c.get("value"), (int, float)) and math.isfinite(c["value"])]
         lines.append(f"   yardstick: 1 unit = CSM {u:.4g} ms/match on aces (this machine x{ys.get('speed_vs_reference')} "
                      "of the 0.22 ms reference)" + (f"; in units: {', '.join(ms)}" if ms else ""))
     lines.append(f"   => {env['verdict']}")

@@ -151,6 +151,20 @@ class Handheld2D:
             self.t["grid"] += time.process_time() - c0
 
         self.pipe.on_registered.append(on_registered)
+        # the pipeline's own stage timings are wall clock; the budget table wants CPU per part
+        self.parts: Dict[str, float] = {"deskew": 0.0, "match": 0.0}
+        self.pipe._deskew = self._cpu_timed("deskew", self.pipe._deskew)  # type: ignore[method-assign]
+        self.pipe.odometry.update = self._cpu_timed("match", self.pipe.odometry.update)  # type: ignore[method-assign]
+
+    def _cpu_timed(self, part: str, fn: Any) -> Any:
+        """``fn`` with its CPU time added to ``self.parts[part]`` (bench instrumentation only)."""
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            c0 = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.parts[part] += time.process_time() - c0
+        return timed
 
     def feed(self, recv: float, kind: str, data: bytes) -> None:
         t = self.t
@@ -249,6 +263,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "cpu_s_by_stage": {k: round(v, 3) for k, v in last.t.items()},
         "cpu_ms_per_scan_by_stage": {k: round(v / max(n_scans, 1) * 1e3, 3) for k, v in last.t.items()},
         "pipeline_stages_ms": pipe.timing_summary(),
+        "cpu_ms_per_scan_in_pipeline": {k: round(v / max(n_scans, 1) * 1e3, 3) for k, v in last.parts.items()},
         "inputs": {
             "imu_readings": sum(1 for r in stream if r[1] == "imu"),
             "lidar_packets": sum(1 for r in stream if r[1] == "lidar"),
@@ -272,11 +287,47 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
 def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
     return [
-        check("real-time factor (CPU time)", fig.get("rtf_cpu"), "x", limit=RTF_BUDGET, higher_is_better=True),
+        # with the yardstick the budget is judged in its units (the same 25x, normalised to the
+        # machine: issue 15); without it, on this machine's own speed
+        check("real-time factor (CPU time)", fig.get("rtf_cpu"), "x",
+              **({} if fig.get("yardstick") else {"limit": RTF_BUDGET, "higher_is_better": True})),
         check("real-time factor (wall time)", fig.get("rtf_wall"), "x"),
         check("CPU per scan, all stages", fig.get("cpu_ms_per_scan_total"), "ms"),
         _units_row(fig),
+        *stage_rows(fig),
     ]
+
+
+def stage_budget(fig: Dict[str, Any]) -> List[Tuple[str, float]]:
+    """CPU ms per scan by stage, the pipeline stage split into its deskew, matching (odometry step:
+    ICP, keyframes, revisits) and the rest (points, rebinning, the registered message): where the
+    time goes, for issue 15's per-stage budget table."""
+    by = dict(fig.get("cpu_ms_per_scan_by_stage") or {})
+    parts = dict(fig.get("cpu_ms_per_scan_in_pipeline") or {})
+    out: List[Tuple[str, float]] = []
+    for name, ms in by.items():
+        if name == "pipeline" and parts:
+            for k, v in parts.items():
+                out.append((f"pipeline: {k}", v))
+            out.append(("pipeline: other", max(float(ms) - sum(parts.values()), 0.0)))
+        else:
+            out.append((name, float(ms)))
+    return out
+
+
+def stage_rows(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
+    """One INFO row per stage: ms per scan, with its share of the total and (with a yardstick) units."""
+    rows = stage_budget(fig)
+    total = sum(v for _, v in rows) or 1.0
+    ys = fig.get("yardstick")
+    out = []
+    for name, ms in rows:
+        u = in_units(ms, ys)
+        label = f"  stage {name} ({100.0 * ms / total:.0f} %" + (f", {u:.2f} u)" if u is not None else ")")
+        row = check(label, round(ms, 3), "ms")
+        row["units_in_figure"] = True  # (the yardstick line need not repeat them)
+        out.append(row)
+    return out
 
 
 #: Issue 15: <= 18 CSM-aces units of CPU per scan (4.0 ms where CSM takes 0.22 ms: real time on an X3
