@@ -240,6 +240,11 @@ def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
     rows.append(check("failed matches", fig.get("failed")))
     rel = fig.get("chained_relation_error")
     if rel:
-        rows.append(check("chained relation error, translation", rel.get("trans_abs_m"), "m"))
-        rows.append(check("chained relation error, rotation", rel.get("rot_abs_deg"), "deg"))
+        # issue 15: the chained trajectory stays more accurate than CSM's with the seed parameters
+        # (its figures from ../shared/anchors/csm/README, scored the same way)
+        c = rel.get("csm") or {}
+        for what, key, ckey, unit in (("translation", "trans_abs_m", "trans_m", "m"), ("rotation", "rot_abs_deg", "rot_deg", "deg")):
+            lim = c.get(ckey)
+            rows.append(check(f"chained relation error, {what}", rel.get(key), unit,
+                              **({"limit": lim, "budget": f"<= CSM {lim} {unit}"} if lim is not None else {})))
     return rows
