@@ -91,3 +91,31 @@ def test_rover_demo_stops_for_obstacles(tmp_path: Path) -> None:
                      r"critical -> STOP -?[0-9.]+ ms", text)
     assert ob["critical_to_stop_ms"] is not None
     assert dr["motor_stopped_s"] > 0.5
+
+
+def test_demo_twins_take_a_loopback_address_nobody_holds() -> None:
+    """Two demos on one machine must not fight over 127.0.0.2:2368 (the Lakibeam twin's source
+    port): the demo config moves the twins to a free 127.x.y.z address."""
+    import socket
+    import tempfile
+    from pathlib import Path
+
+    from runtime.commands.demo import TWIN_PORTS, demo_config, free_loopback_address
+
+    held = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        held.bind(("127.0.0.2", 2368))  # as a running demo holds it
+    except OSError:
+        pass  # something else holds it already: the point stands
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            for profile in ("handheld", "rover"):
+                cfg = demo_config(profile, Path(d), Path(d), 1.0, 0)
+                ips = {getattr(dev, "device_ip", None) for dev in cfg.enabled_devices().values()} - {None}
+                assert ips and "127.0.0.2" not in ips and all(ip.startswith("127.") for ip in ips)
+        ip = free_loopback_address()
+        for port in TWIN_PORTS:  # the address it gives is free on every twin port
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
+                sk.bind((ip, port))
+    finally:
+        held.close()
