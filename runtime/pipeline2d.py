@@ -132,10 +132,13 @@ class GyroBuffer:
         self.horizon = horizon
         self._t: Deque[float] = deque()
         self._w: Deque[float] = deque()
+        #: the arrays of the samples as they stand (a scan asks three times between two samples)
+        self._arrays: Optional[Tuple[np.ndarray, np.ndarray]] = None
 
     def add(self, stamp: float, wz: float) -> None:
         if self._t and stamp <= self._t[-1]:
             return
+        self._arrays = None
         self._t.append(stamp)
         self._w.append(wz)
         cut = stamp - self.horizon
@@ -147,7 +150,14 @@ class GyroBuffer:
         return len(self._t)
 
     def arrays(self) -> Tuple[np.ndarray, np.ndarray]:
-        return np.fromiter(self._t, np.float64, len(self._t)), np.fromiter(self._w, np.float64, len(self._w))
+        """(stamps, rates) as arrays; the same (read-only) pair until the next :meth:`add`."""
+        if self._arrays is None:
+            t = np.fromiter(self._t, np.float64, len(self._t))
+            w = np.fromiter(self._w, np.float64, len(self._w))
+            t.flags.writeable = False
+            w.flags.writeable = False
+            self._arrays = (t, w)
+        return self._arrays
 
 
 class Pipeline2D:
