@@ -265,9 +265,10 @@ class Reference:
     def tree(self) -> cKDTree:
         """The kd-tree over the points (general references, and the rare fallback of ordered ones)."""
         if self._tree is None:
-            # leafsize 16 (was 4): on submaps of the handheld walk (3,000-6,000 points, 361 queries)
-            # queries 8 % and builds 33 % faster; the nearest neighbour is exact either way
-            self._tree = cKDTree(self.points, leafsize=16, balanced_tree=False, compact_nodes=False)
+            # leafsize 4: 16 queries ~8 % and builds ~33 % faster on the handheld walk's submaps, but
+            # it breaks ties between equidistant points differently, and that alone moved the full
+            # aces replay from 0.0487 to 0.0596 m and fr-clinic from 1.10 to 1.61 m (issue 15)
+            self._tree = cKDTree(self.points, leafsize=4, balanced_tree=False, compact_nodes=False)
         return self._tree
 
     @classmethod
