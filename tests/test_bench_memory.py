@@ -33,3 +33,18 @@ def test_short_run_samples_the_service(tmp_path: Path) -> None:
     assert {n: d["state"] for n, d in devs.items()} == {"imu": "connected", "lidar": "connected"}
     assert res["final_save"]["path"]  # the mapping session was started and saved at the end
     assert res["twins"]["wt61c"]["readings"] > 300
+
+
+def test_rows_budget_the_scans_the_odometry_dropped() -> None:
+    """Issue 15, live: no scan may be dropped because matching fell behind (``scan -> odometry``)."""
+    from runtime.bench import memory
+
+    fig = {"summary": {"handheld": {"peak_mb": 120.0, "slope_mb_per_10min": 1.0,
+                                    "scans_dropped": memory._scans_dropped({"status_at_end": {"bus_dropped": {}}})}}}
+    rows = {r["figure"]: r for r in memory.checks(fig)}
+    assert rows["handheld: scans dropped before matching"]["verdict"] == "PASS"
+    st = {"status_at_end": {"bus_dropped": {"scan->odometry": 3, "scan.registered->mapping": 9}}}
+    assert memory._scans_dropped(st) == 3
+    fig["summary"]["handheld"]["scans_dropped"] = 3
+    assert {r["figure"]: r for r in memory.checks(fig)}["handheld: scans dropped before matching"]["verdict"] == "FAIL"
+    assert memory._scans_dropped({}) is None

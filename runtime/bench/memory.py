@@ -156,6 +156,10 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
             "loop_stall_ms": st.get("loop_stall_ms"),
             "devices": {n: {"state": d.get("state"), "rate_hz": d.get("rate_hz")} for n, d in (st.get("devices") or {}).items()},
             "mapping": {k: (st.get("mapping") or {}).get(k) for k in ("state", "scans", "counters", "grid")},
+            # messages a full mailbox dropped, per topic -> subscriber (issue 15: no scan dropped
+            # because matching fell behind: ``scan -> odometry`` must stay 0)
+            "bus_dropped": {f"{t}->{n}": sub.get("dropped") for t, b in (st.get("bus") or {}).items()
+                            for n, sub in (b.get("subscribers") or {}).items() if sub.get("dropped")},
         }
     finally:
         if proc.returncode is None:
@@ -198,9 +202,18 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                                                  float(getattr(args, "interval", 1.0)),
                                                  not getattr(args, "no_mapping", False)))
     out["summary"] = {p: {"peak_mb": out[p].get("peak_mb"), "budget_mb": BUDGETS_MB[p], "verdict": out[p].get("verdict"),
-                          "slope_mb_per_10min": out[p].get("rss_slope_mb_per_10min_second_half")} for p in profiles}
+                          "slope_mb_per_10min": out[p].get("rss_slope_mb_per_10min_second_half"),
+                          "scans_dropped": _scans_dropped(out[p])} for p in profiles}
     out["machine"] = machine()
     return out
+
+
+def _scans_dropped(prof: Dict[str, Any]) -> Optional[int]:
+    """Scans the odometry's mailbox dropped (matching behind the LiDAR); None without a status."""
+    st = prof.get("status_at_end")
+    if not isinstance(st, dict) or "bus_dropped" not in st:
+        return None
+    return int(sum(v for k, v in st["bus_dropped"].items() if k.startswith("scan->odometry")))
 
 
 def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
@@ -208,4 +221,6 @@ def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
     for prof, s in (fig.get("summary") or {}).items():
         rows.append(check(f"{prof}: peak RSS", s.get("peak_mb"), "MB", limit=BUDGETS_MB[prof]))
         rows.append(check(f"{prof}: RSS slope, second half", s.get("slope_mb_per_10min"), "MB/10 min"))
+        if "scans_dropped" in s:
+            rows.append(check(f"{prof}: scans dropped before matching", s.get("scans_dropped"), limit=0))
     return rows
