@@ -75,6 +75,8 @@ class LoopParams:
     drift_yaw_per_m: float
     correlative_min_score: float
     optimize_every: int
+    #: an incremental solve stops after the step that ends past this (s; 0 = no time bound)
+    optimize_max_seconds: float
     final_iterations: int
     #: table building (the odometry's keyframe settings)
     max_segment_length: float
@@ -116,7 +118,7 @@ class LoopCloser:
         self.scans: List[Tuple[float, int, np.ndarray]] = []
         self.pending: List[_Pending] = []
         self.counters: Dict[str, int] = {"nodes": 0, "loops_tried": 0, "loops_accepted": 0, "loops_rejected": 0,
-                                         "correlative": 0, "optimizations": 0}
+                                         "correlative": 0, "optimizations": 0, "optimizations_timed_out": 0}
         self.rejected: Dict[str, int] = {}
         self.solve_seconds: List[float] = []
         self._since_opt = 0
@@ -161,7 +163,7 @@ class LoopCloser:
         if prm.loop_every > 0 and j % prm.loop_every == 0:
             self._detect(j)
         if self._dirty and self._since_opt >= prm.optimize_every:
-            self.optimize(prm.graph.max_iterations)
+            self.optimize(prm.graph.max_iterations, prm.optimize_max_seconds)
 
     # -- loops -------------------------------------------------------------------------------------
     def candidates(self, j: int) -> List[int]:
@@ -280,11 +282,13 @@ class LoopCloser:
         self.rejected[why] = self.rejected.get(why, 0) + 1
 
     # -- output ------------------------------------------------------------------------------------
-    def optimize(self, iterations: int = 0) -> None:
-        """Re-optimise the graph (bounded by ``iterations``, default the params')."""
-        st = self.graph.optimize(iterations)
+    def optimize(self, iterations: int = 0, max_seconds: float = 0.0) -> None:
+        """Re-optimise the graph (bounded by ``iterations``, default the params', and by
+        ``max_seconds`` when > 0)."""
+        st = self.graph.optimize(iterations, max_seconds)
         self.solve_seconds.append(st.seconds)
         self.counters["optimizations"] += 1
+        self.counters["optimizations_timed_out"] += int(st.timed_out)
         self._since_opt = 0
         self._dirty = False
 
@@ -301,6 +305,20 @@ class LoopCloser:
         idx = np.array([s[1] for s in self.scans])
         off = np.array([s[2] for s in self.scans]).reshape(-1, 3)
         return se2.compose(X[idx], off)
+
+    def correct(self, stamps: np.ndarray, odom_poses: np.ndarray) -> np.ndarray:
+        """Corrected poses ``(N, 3)`` of any odom-frame poses stamped ``stamps``: each is carried by
+        the correction of the newest node not after it (the first node before the first), as
+        :meth:`trajectory` does for the scans given to :meth:`add`. For a caller that keeps every
+        pose itself while this closer may have seen only some of the scans (a live worker that
+        skips scans when it falls behind)."""
+        P = np.asarray(odom_poses, dtype=np.float64).reshape(-1, 3)
+        if not self.nodes or P.shape[0] == 0:
+            return P.copy()
+        ns = np.array([n.stamp for n in self.nodes])
+        k = np.clip(np.searchsorted(ns, np.asarray(stamps, dtype=np.float64), side="right") - 1, 0, len(self.nodes) - 1)
+        odo = np.array([n.odom for n in self.nodes])[k]
+        return se2.compose(self.graph.pose_array()[k], se2.between(odo, P))
 
     def node_poses(self) -> np.ndarray:
         return self.graph.pose_array()

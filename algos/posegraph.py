@@ -73,6 +73,8 @@ class SolveStats:
     #: loop edges whose DCS scale fell below 0.5 (effectively rejected)
     downweighted: int = 0
     converged: bool = False
+    #: stopped by ``max_seconds`` before ``max_iterations`` or convergence
+    timed_out: bool = False
 
 
 @dataclass
@@ -228,9 +230,11 @@ class PoseGraph:
         e = self.residuals(X, ei, ej, ez)
         return float(np.einsum("ei,eij,ej,e->", e, eo, e, w))
 
-    def optimize(self, max_iterations: int = 0) -> SolveStats:
+    def optimize(self, max_iterations: int = 0, max_seconds: float = 0.0) -> SolveStats:
         """Levenberg-Marquardt from the current estimate, at most ``max_iterations`` (default: the
-        params') steps; node 0 stays fixed. Returns (and keeps in ``last``) what it did."""
+        params') steps; node 0 stays fixed. ``max_seconds`` > 0 also stops it after the first step
+        that ends past that much time (a live solve must not hold its worker for long: the next
+        solve goes on from where this one stopped). Returns (and keeps in ``last``) what it did."""
         prm = self.params
         t0 = time.perf_counter()
         st = SolveStats(nodes=len(self.poses), edges=len(self.ei))
@@ -266,6 +270,9 @@ class PoseGraph:
                 lam *= 4.0
                 if lam > 1e8:
                     break
+            if max_seconds > 0 and time.perf_counter() - t0 >= max_seconds:
+                st.timed_out = True
+                break
         self.poses = [row.copy() for row in X]
         st.chi2_after = chi2
         st.downweighted = int(np.count_nonzero((arr[4] == LOOP) & (w < 0.25)))
@@ -313,7 +320,7 @@ def stats_dict(st: SolveStats) -> Dict[str, float]:
     return {
         "iterations": st.iterations, "chi2_before": round(st.chi2_before, 3), "chi2_after": round(st.chi2_after, 3),
         "seconds": round(st.seconds, 4), "nodes": st.nodes, "edges": st.edges,
-        "downweighted": st.downweighted, "converged": st.converged,
+        "downweighted": st.downweighted, "converged": st.converged, "timed_out": st.timed_out,
     }
 
 

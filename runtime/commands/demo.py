@@ -313,23 +313,35 @@ def _score(app: Any, result: Dict[str, Any]) -> Dict[str, Any]:
         out["ground_truth"] = str(gt_path)
         if traj.exists():
             try:
-                from algos.metrics import ate, rpe
-                from runtime.commands.eval import load_tum
-
-                ts, ps = load_tum(str(traj))
-                gs, gp = load_tum(str(gt_path))
-                a = ate(ts, ps, gs, gp, 0.02)
-                r = rpe(ts, ps, gs, gp, 1.0, 0.02)
-                out["accuracy"] = {
-                    "ate_rmse_m": round(float(a["rmse"]), 4),
-                    "ate_max_m": round(float(a["max"]), 4),
-                    "rpe_1s_trans_mean_m": round(float(r["trans_abs_m"]["mean"]), 4),
-                    "rpe_1s_rot_mean_deg": round(float(r["rot_abs_deg"]["mean"]), 3),
-                    "poses": int(a["matched"]),
-                }
+                out["accuracy"] = _accuracy(traj, gt_path)
+                odo = Path(session) / "odometry.tum"  # the SLAM back end's session: the odometry's, before
+                if odo.exists():
+                    out["accuracy_odometry"] = _accuracy(odo, gt_path)
             except Exception as e:  # noqa: BLE001
                 out["accuracy_error"] = f"{type(e).__name__}: {e}"
+    slam = ((st.get("mapping") or {}).get("slam") or {}) if isinstance(st.get("mapping"), dict) else {}
+    saved = (m.get("slam") if isinstance(m, dict) else None) or slam
+    if saved:
+        out["slam"] = {k: saved.get(k) for k in ("counters", "rejected", "loop_edges", "solve_s_max", "worker")}
     return out
+
+
+def _accuracy(traj: Path, gt_path: Path) -> Dict[str, Any]:
+    """ATE and 1 s RPE of a TUM trajectory against the ground truth (both in the map frame)."""
+    from algos.metrics import ate, rpe
+    from runtime.commands.eval import load_tum
+
+    ts, ps = load_tum(str(traj))
+    gs, gp = load_tum(str(gt_path))
+    a = ate(ts, ps, gs, gp, 0.02)
+    r = rpe(ts, ps, gs, gp, 1.0, 0.02)
+    return {
+        "ate_rmse_m": round(float(a["rmse"]), 4),
+        "ate_max_m": round(float(a["max"]), 4),
+        "rpe_1s_trans_mean_m": round(float(r["trans_abs_m"]["mean"]), 4),
+        "rpe_1s_rot_mean_deg": round(float(r["rot_abs_deg"]["mean"]), 3),
+        "poses": int(a["matched"]),
+    }
 
 
 def _in_map_frame(world: Any, traj: Path, sc: Any) -> Any:
@@ -396,6 +408,13 @@ def format_summary(s: Dict[str, Any]) -> str:
                      f"{acc.get('rpe_1s_trans_mean_m')} m / {acc.get('rpe_1s_rot_mean_deg')} deg, {acc.get('poses')} poses")
     elif s.get("accuracy_error"):
         lines.append(f"  accuracy: not scored ({s['accuracy_error']})")
+    sl = s.get("slam")
+    if sl:
+        c = sl.get("counters") or {}
+        odo = s.get("accuracy_odometry") or {}
+        lines.append(f"  slam: loops tried {c.get('loops_tried', 0)}, accepted {c.get('loops_accepted', 0)}, rejected "
+                     f"{c.get('loops_rejected', 0)}; optimisations {c.get('optimizations', 0)}; ATE rmse odometry "
+                     f"{odo.get('ate_rmse_m', '-')} m -> optimised {(acc or {}).get('ate_rmse_m', '-')} m")
     dr = s.get("drive")
     if dr:
         lines.append(f"  drive: {dr.get('commands_published')} decisions published ({dr.get('stop_commands')} STOP; one per "

@@ -264,6 +264,7 @@ def _write_run(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
     session.json in one atomic commit; then the summary lines and the folder on stdout."""
     from drivers.formats import atomic, tum
     from runtime import mapsave
+    from runtime.tasks.mapping.slam import ODOMETRY_TUM
 
     st, P = res["stamps"], res["poses"]
     info = source.info() if hasattr(source, "info") else {}
@@ -276,7 +277,7 @@ def _write_run(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
     try:
         folder = run_folder(Path(args.out), _input_name(path))
         if backend is not None:
-            atomic.atomic_write(folder / "odometry.tum", tum.encode_tum(odo_traj))
+            atomic.atomic_write(folder / ODOMETRY_TUM, tum.encode_tum(odo_traj))
         if mapper is None:
             atomic.atomic_write(folder / "trajectory.tum", tum.encode_tum(traj))
     except (OSError, atomic.MapSaveError) as e:

@@ -8,6 +8,7 @@ clock of the tasks, so a replay records the recording's times); the wall-clock d
 
 from __future__ import annotations
 
+import asyncio
 import datetime as _dt
 import logging
 import shutil
@@ -21,8 +22,10 @@ import numpy as np
 from algos.grid import OccupancyGrid
 from drivers.formats import atomic
 from drivers.formats.foxglove_schemas import SessionExtras
+from drivers.formats.tum import encode_tum
 from runtime import mapsave
 from runtime.control import CommandError
+from runtime.tasks.mapping.slam import ODOMETRY_TUM, SlamSnapshot
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.tasks.mapping.session import MappingSession
@@ -46,10 +49,30 @@ def save_job(
     level: int,
     mcap_max_bytes: int = 0,
     mcap_extras: Optional[SessionExtras] = None,
+    odometry: Optional[np.ndarray] = None,
 ) -> mapsave.SaveResult:
-    """The worker's part of a save (the whole folder, atomically)."""
+    """The worker's part of a save (the whole folder, atomically); ``odometry`` (the odometry's
+    trajectory when ``traj`` is the SLAM back end's) joins the commit as odometry.tum."""
+    extra = {ODOMETRY_TUM: encode_tum(odometry)} if odometry is not None else None
     return mapsave.save_session(folder, grid, traj, meta, occupied_thresh=occ, free_thresh=free, png=png, png_level=level,
-                                mcap_max_bytes=mcap_max_bytes, mcap_extras=mcap_extras)
+                                mcap_max_bytes=mcap_max_bytes, mcap_extras=mcap_extras, extra_files=extra)
+
+
+async def slam_snapshot(m: "MappingSession", traj: np.ndarray) -> Optional[SlamSnapshot]:
+    """The back end's optimised trajectory and rebuilt grid for a save (on its worker, after every
+    scan it was given); None without a back end, or when it failed (said in status and the log:
+    the save then writes the odometry's trajectory and the live map)."""
+    if m.slam is None:
+        return None
+    cfg = m.cfg
+    try:
+        return await asyncio.wrap_future(m.slam.call(lambda b: b.snapshot(traj, cfg)))
+    except Exception as e:  # noqa: BLE001 - a failed solve must not lose the session's save
+        m.counters["slam_failures"] += 1
+        m.last_error = f"slam: {type(e).__name__}: {e}"
+        log.error("the SLAM back end could not give the optimised trajectory (%s: %s); saving the odometry's",
+                  type(e).__name__, e)
+        return None
 
 
 def remove_session(maps_dir: Path, folder: Path) -> bool:
@@ -104,10 +127,16 @@ async def save(m: "MappingSession", why: str) -> Dict[str, Any]:
         traj = m.trajectory.array()
         s = m.cfg
         t0 = time.perf_counter()
+        grid, odometry = m.grid, None
         try:
+            snap = await slam_snapshot(m, traj)
+            if snap is not None:
+                odometry, traj = traj, snap.trajectory
+                grid = snap.grid if snap.grid is not None else grid
+                meta["slam"] = dict(snap.status, map_rebuilt=snap.grid is not None, snapshot_s=round(time.perf_counter() - t0, 4))
             res = await m.in_worker(
-                save_job, folder, m.grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression,
-                s.mcap_max_bytes if s.mcap else 0, m.mcap_extras() if s.mcap else None,
+                save_job, folder, grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression,
+                s.mcap_max_bytes if s.mcap else 0, m.mcap_extras() if s.mcap else None, odometry,
             )
         except atomic.MapSaveError as e:
             m.counters["save_failures"] += 1

@@ -11,6 +11,11 @@ On a rover (obstacle monitor / drive decision in the config) the session also re
 states and drive commands of the session, bounded (:class:`RecentLog`: the latest, at most 10 Hz), for
 session.mcap's ``/obstacles`` and ``/drive``; they do not touch the map.
 
+With ``[slam] enabled`` every registered scan of a session also goes to the SLAM back end on its
+own thread (:class:`runtime.tasks.mapping.live_slam.SlamWorker`: loop search, solves and the grid
+rebuild off the loop); a save then writes the optimised trajectory and the map rebuilt from the
+corrected nodes, with the odometry's trajectory beside them as ``odometry.tum`` (as ``scout replay``).
+
 All times are ``app.clock()`` (see :class:`runtime.app.App`), so a replay behaves as the live run did.
 """
 
@@ -36,6 +41,8 @@ from runtime.tasks.mapping import saving
 from runtime.tasks.mapping import status as status_mod
 from runtime.tasks.mapping.builder import MapBuilder, Pose, Trajectory, integrate
 from runtime.tasks.mapping.history import RecentLog
+from runtime.tasks.mapping.live_slam import SlamWorker
+from runtime.tasks.mapping.slam import SlamBackend
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
@@ -62,6 +69,11 @@ class MappingSession:
         self.obstacles = RecentLog(key=lambda m: m.level)
         self.drive = RecentLog(key=lambda m: m.action)
         self.worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-map")
+        #: the SLAM back end's worker (``[slam] enabled``), one graph per session
+        self.slam: Optional[SlamWorker] = None
+        if app.cfg.slam.enabled:
+            slam, odo = app.cfg.slam, app.cfg.odometry
+            self.slam = SlamWorker(lambda: SlamBackend(slam, odo), slam.queue_depth)
         self.running = False  # a session is collecting scans
         self.saving = 0  # saves in progress
         self.folder: Optional[Path] = None
@@ -109,8 +121,8 @@ class MappingSession:
         return now if self.running else (self.stopped_mono or now)
 
     def idle(self) -> bool:
-        """Nothing waits for the worker (replay's idle check)."""
-        return not self.backlog and not self._jobs
+        """Nothing waits for the workers (replay's idle check)."""
+        return not self.backlog and not self._jobs and (self.slam is None or self.slam.idle())
 
     def event(self, event: str, path: str = "", error: str = "") -> None:
         now = self.app.clock()
@@ -197,6 +209,8 @@ class MappingSession:
         self.started_wall = when.astimezone()
         self.started_mono = self.app.clock()
         await self.in_worker(self.builder.reset)
+        if self.slam is not None:
+            await asyncio.wrap_future(self.slam.reset())
         self.obstacles.clear()
         self.drive.clear()
         self.counters.clear()
@@ -245,6 +259,8 @@ class MappingSession:
                 if folder in self.created_here:
                     removed = await self.in_worker(saving.remove_session, self.maps_dir, folder)
                 await self.in_worker(self.grid.clear)
+                if self.slam is not None:
+                    await asyncio.wrap_future(self.slam.reset())
                 self.trajectory.clear()
                 self.backlog.clear()
                 self.obstacles.clear()
@@ -285,6 +301,8 @@ class MappingSession:
         if not self.running:
             return
         self.counters["scans_received"] += 1
+        if self.slam is not None:
+            self.slam.submit(reg)
         pose = self.builder.accept(reg)
         if pose is None:
             return
@@ -417,6 +435,8 @@ class MappingSession:
                     pass
         finally:
             self.worker.shutdown(wait=False)
+            if self.slam is not None:
+                self.slam.close()
 
     # -- status -----------------------------------------------------------------------------------
     def status(self) -> Dict[str, Any]:

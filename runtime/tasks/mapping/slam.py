@@ -7,23 +7,32 @@ is in :mod:`algos.loops`; this module only turns settings into its parameters an
 its inputs, and keeps each node's scan so the grid can be rebuilt from the corrected nodes
 (:mod:`runtime.tasks.mapping.rebuild`).
 
-Not yet a live task under ``scout run`` (issue 16 item 5 live: not done on this branch).
+Live (``scout run``, ``scout demo``), the mapping session owns one inside a
+:class:`runtime.tasks.mapping.live_slam.SlamWorker` (a thread, so loop search, solves and the
+rebuild stay off the event loop) and saves :meth:`SlamBackend.snapshot` of it.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, List
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
 from algos.correlative import CorrelativeParams
 from algos.loops import LoopCloser, LoopParams
 from algos.posegraph import PoseGraphParams
+from algos.grid import OccupancyGrid
 from runtime.messages import LaserScan, RegisteredScan
 from runtime.pipeline2d import icp_params, scan_to_points
 from runtime.settings.convert import to_params
+from runtime.settings.mapping import MappingSettings
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.slam import SlamSettings
+from runtime.tasks.mapping.rebuild import rebuild
+
+#: The odometry's trajectory beside the optimised ``trajectory.tum`` (replay and live sessions).
+ODOMETRY_TUM = "odometry.tum"
 
 
 def loop_params(s: SlamSettings, odometry: OdometrySettings) -> LoopParams:
@@ -38,6 +47,17 @@ def loop_params(s: SlamSettings, odometry: OdometrySettings) -> LoopParams:
         max_flatness=odometry.max_flatness,
         segment_range_factor=odometry.segment_range_factor,
     )
+
+
+@dataclass
+class SlamSnapshot:
+    """What a save of a live session takes from the back end (:meth:`SlamBackend.snapshot`)."""
+
+    #: ``(N, 4)`` ``[stamp, x, y, yaw]``: the session's trajectory, corrected by the graph
+    trajectory: np.ndarray
+    #: the grid rebuilt from the corrected nodes, or None when no loop moved them (the live grid is right)
+    grid: Optional[OccupancyGrid]
+    status: Dict[str, Any]
 
 
 class SlamBackend:
@@ -67,3 +87,16 @@ class SlamBackend:
 
     def status(self) -> Dict[str, Any]:
         return self.closer.status()
+
+    def snapshot(self, odometry: np.ndarray, mapping: MappingSettings) -> SlamSnapshot:
+        """The final solve (``final_iterations``, as at the end of a replay), ``odometry`` (the
+        session's ``(N, 4)`` trajectory) corrected by the graph, and the grid rebuilt from the
+        corrected nodes when there is a loop. CPU-heavy: the live worker runs it."""
+        self.finish()
+        traj = np.asarray(odometry, dtype=np.float64).reshape(-1, 4)
+        out = traj.copy()
+        out[:, 1:] = self.closer.correct(traj[:, 0], traj[:, 1:])
+        grid = None
+        if self.closer.graph.loop_count() and self.node_scans:
+            grid = rebuild(mapping, self.node_scans, self.node_poses())
+        return SlamSnapshot(out, grid, self.status())

@@ -46,6 +46,7 @@ def status(m: "MappingSession") -> Dict[str, Any]:
         "last_save": dict(m.last_save),
         "last_error": m.last_error,
         "recovered": m.recovered,
+        **({"slam": m.slam.status()} if m.slam is not None else {}),
     }
 
 
@@ -56,4 +57,8 @@ def summary(m: "MappingSession") -> str:
         return "map: idle"
     paused = paused_for(m)
     extra = f", no scans for {paused:.0f} s" if paused else ""
+    if m.slam is not None:
+        c = m.slam.status().get("counters", {})
+        extra += (f"; loops tried {c.get('loops_tried', 0)}, accepted {c.get('loops_accepted', 0)}, "
+                  f"rejected {c.get('loops_rejected', 0)}, solves {c.get('optimizations', 0)}")
     return f"map: {m.state} {m.session_name} ({m.counters.get('scans_integrated', 0)} scans{extra})"
