@@ -185,7 +185,7 @@ PAIRS = [
         lambda s: loop_params(s, OdometrySettings()),
         caller={k: "[odometry]'s keyframe-table settings" for k in
                 ("max_segment_length", "normal_window", "max_flatness", "segment_range_factor")},
-        settings_only={"enabled": "builds the back end"},
+        settings_only={"enabled": "builds the back end", "queue_depth": "the live worker's queue (runtime.tasks.mapping.live_slam)"},
     ),
     Pair(
         LioSettings,

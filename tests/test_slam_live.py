@@ -1,0 +1,121 @@
+"""The SLAM back end live (issue 16 item 5): the worker's bounded latest-wins queue, and the handheld
+demo (twins over real wire bytes) closing its loop with the back end in the mapping session.
+
+The demo test runs the whole 53 s walk around the block at ``--speed 3`` (about 20 s wall): the walk
+comes back to its start only at its end, so a shorter run has no loop to close. At speed 3 the
+IMU twin does not speed up, so the odometry is worse than at speed 1 (ATE ~0.1-0.25 m instead of
+~0.01 m); the test asks for an accepted loop, a saved odometry.tum beside trajectory.tum, and an
+optimised ATE not worse than the odometry's by more than ``ATE_TOLERANCE_M`` (at speed 1 both are
+~0.009 m and the loop edges' sigma floors move the poses by a few mm either way).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+
+from runtime.tasks.mapping.live_slam import SlamWorker
+from tests.conftest import REPO, eventually, run_async
+
+ATE_TOLERANCE_M = 0.01
+
+
+class _Backend:
+    """A stand-in back end whose ``add`` blocks until released (the worker is 'behind')."""
+
+    def __init__(self, gate: threading.Event, seen: List[Any]) -> None:
+        self.gate = gate
+        self.seen = seen
+
+    def add(self, reg: Any) -> bool:
+        self.gate.wait(10.0)
+        self.seen.append(reg)
+        return True
+
+    def status(self) -> Dict[str, Any]:
+        return {"counters": {"nodes": len(self.seen)}}
+
+
+def test_worker_queue_is_bounded_latest_wins_and_keeps_jobs() -> None:
+    gate = threading.Event()
+    seen: List[Any] = []
+    w = SlamWorker(lambda: _Backend(gate, seen), depth=5, name="test-slam")
+    try:
+        w.submit(0)
+        # the worker takes scan 0 and blocks in add(); wait for that, not for a time
+        assert run_async(eventually(lambda: w.status()["worker"]["waiting"] == 0, 10.0))
+        job = w.call(lambda b: list(b.seen))  # queued behind nothing yet: never skipped
+        for k in range(1, 13):
+            w.submit(k)
+        st = w.status()["worker"]
+        assert st["waiting"] == 5 and st["skipped"] == 7 and st["submitted"] == 13
+        assert not w.idle()
+        gate.set()
+        assert run_async(eventually(w.idle, 10.0))
+        # scan 0 (already taken), then the job, then the 5 newest scans: the oldest waiting were skipped
+        assert job.result(5.0) == [0]
+        assert seen == [0, 8, 9, 10, 11, 12]
+        st = w.status()
+        assert st["worker"]["processed"] == 6 and st["worker"]["max_depth"] == 5
+        assert st["counters"]["nodes"] == 6
+        # reset: a fresh backend, after what was queued
+        w.submit(13)
+        w.reset().result(5.0)
+        assert seen[-1] == 13
+    finally:
+        gate.set()
+        w.close()
+    assert w.call(lambda b: 1).exception(1.0) is not None  # closed: jobs fail instead of hanging
+
+
+def test_worker_survives_a_failing_scan() -> None:
+    class Bad(_Backend):
+        def add(self, reg: Any) -> bool:
+            if reg == "bad":
+                raise ValueError("broken scan")
+            return super().add(reg)
+
+    gate = threading.Event()
+    gate.set()
+    seen: List[Any] = []
+    w = SlamWorker(lambda: Bad(gate, seen), depth=4, name="test-slam")
+    try:
+        for r in ("a", "bad", "b"):
+            w.submit(r)
+        assert run_async(eventually(w.idle, 10.0))
+        st = w.status()["worker"]
+        assert seen == ["a", "b"] and st["errors"] == 1 and "broken scan" in st["last_error"]
+    finally:
+        w.close()
+
+
+def test_handheld_demo_closes_its_loop(tmp_path: Path) -> None:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    p = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "demo", "--speed", "3", "--json", "--out", str(tmp_path / "maps")],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
+    )
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    s = json.loads(p.stdout)
+    assert not s["problems"], s["problems"]
+    slam = s["slam"]
+    c = slam["counters"]
+    assert c["loops_accepted"] >= 1 and c["optimizations"] >= 1, slam
+    assert c["loops_tried"] >= c["loops_accepted"]
+    assert slam["worker"]["errors"] == 0
+    session = Path(s["session_dir"])
+    odo = np.loadtxt(session / "odometry.tum")
+    opt = np.loadtxt(session / "trajectory.tum")
+    assert odo.shape == opt.shape and np.array_equal(odo[:, 0], opt[:, 0])
+    assert not np.array_equal(odo[:, 1:3], opt[:, 1:3])  # the graph moved the poses
+    after, before = s["accuracy"]["ate_rmse_m"], s["accuracy_odometry"]["ate_rmse_m"]
+    assert after <= before + ATE_TOLERANCE_M, (before, after)
+    meta = json.loads((session / "session.json").read_text())
+    assert meta["slam"]["map_rebuilt"] is True
