@@ -47,7 +47,8 @@ def _error(stamps: np.ndarray, poses: np.ndarray, rel: np.ndarray) -> float:
 
 def test_aces_slice_closes_its_loop_laser_only() -> None:
     cfg = config_mod.load(REPO / "config" / "carmen-laser.toml")
-    cfg = msgspec.structs.replace(cfg, slam=msgspec.structs.replace(cfg.slam, enabled=True))
+    # as scout replay runs it: no time bound on a solve (reproducible on a loaded machine)
+    cfg = msgspec.structs.replace(cfg, slam=msgspec.structs.replace(cfg.slam, enabled=True, optimize_max_seconds=0.0))
     items = [it for it in CarmenFormat().open(LOG, cfg) if SLICE[0] <= it.scan.stamp <= SLICE[1]]
     backend = SlamBackend(cfg.slam, cfg.odometry)
     res = replay(items, cfg, hooks=[backend.add])

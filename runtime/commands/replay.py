@@ -234,7 +234,9 @@ def _replay_2d(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
     if cfg.slam.enabled:
         from runtime.tasks.mapping.slam import SlamBackend
 
-        backend = SlamBackend(cfg.slam, cfg.odometry)
+        # Offline no solve stalls anything, and a time bound would make the result depend on the
+        # machine's load: replays solve without [slam] optimize_max_seconds (the live worker's bound).
+        backend = SlamBackend(msgspec.structs.replace(cfg.slam, optimize_max_seconds=0.0), cfg.odometry)
     map_time = [0.0]
 
     def map_hook(reg: Any) -> None:

@@ -44,7 +44,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     drift_yaw_per_m: Annotated[float, doc("expected yaw drift per metre (the kernel's gate)", "rad", gt=0)] = 0.005
     correlative_min_score: Annotated[float, doc("the correlative search's best must score at least this", ge=0, le=1)] = 0.4
     optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10
-    optimize_max_seconds: Annotated[float, doc("an incremental solve stops after the step that ends past this (0 = no bound)", "s", ge=0)] = 0.5
+    optimize_max_seconds: Annotated[float, doc("live: an incremental solve stops after the step that ends past this (0 = no bound; scout replay: none)", "s", ge=0)] = 0.5
     queue_depth: Annotated[int, doc("live: registered scans waiting for the back end's worker (oldest skipped, counted)", ge=1)] = 100
     final_iterations: Annotated[int, doc("iterations of the final solve at the end of a log", ge=1)] = 30
     graph_max_iterations: Annotated[int, doc("LM iterations per incremental solve (bounds its time)", ge=1)] = 5

@@ -16,7 +16,8 @@ What it does:
 
 Modules: :mod:`.builder` (the mapper core shared with ``scout replay``: :class:`MapBuilder`,
 :class:`OfflineMapper`), :mod:`.session` (state machine, data path, the coroutine), :mod:`.saving`
-(files and session.json), :mod:`.status`. The session is ``app.mapping`` (a
+(files and session.json), :mod:`.status`; with ``[slam] enabled``, :mod:`.live_slam` (the back end's
+worker thread), :mod:`.slam` (the back end) and :mod:`.rebuild` (the grid from corrected nodes). The session is ``app.mapping`` (a
 :class:`runtime.services.MappingService`).
 """
 

@@ -209,11 +209,15 @@ class MappingSession:
         self.started_wall = when.astimezone()
         self.started_mono = self.app.clock()
         await self.in_worker(self.builder.reset)
-        if self.slam is not None:
-            await asyncio.wrap_future(self.slam.reset())
+        await self._new_graph()
         self.obstacles.clear()
         self.drive.clear()
         self.counters.clear()
+
+    async def _new_graph(self) -> None:
+        """A new session's pose graph (on the SLAM worker, after the scans it was given)."""
+        if self.slam is not None:
+            await asyncio.wrap_future(self.slam.reset())
 
     async def _resume(self) -> None:
         assert self.folder is not None
@@ -259,8 +263,7 @@ class MappingSession:
                 if folder in self.created_here:
                     removed = await self.in_worker(saving.remove_session, self.maps_dir, folder)
                 await self.in_worker(self.grid.clear)
-                if self.slam is not None:
-                    await asyncio.wrap_future(self.slam.reset())
+                await self._new_graph()
                 self.trajectory.clear()
                 self.backlog.clear()
                 self.obstacles.clear()
