@@ -17,6 +17,13 @@ odometry edge between consecutive nodes, and looks for loops:
   nearby newer node implies the same correction (two independent matches agreeing on a drift is
   what a false match in a repetitive corridor rarely does). Counted: tried / accepted / rejected
   (with the reason).
+* **Wide search** (``loop_global_every`` > 0), for drift beyond the local window (metres after a
+  long walk, as on the hospital log): at every k-th node whose local search found nothing, older
+  nodes out to ``loop_global_max_radius`` (the same radius law, a larger cap), in turns, are asked
+  "is this node at that one's place": a correlative window of ``search_global_window_xy`` around
+  the old node itself (cells of ``search_global_resolution``), then locally and by ICP. Such a match is never accepted alone: the
+  next nodes are matched (local window) where it says they are, against the old node nearest to
+  that place, and only an agreeing second match accepts both.
 * **Optimisation.** :class:`algos.posegraph.PoseGraph` (sparse LM, dynamic covariance scaling on
   loop edges judged against the drift expected over the loop's travel). At most every
   ``optimize_every`` nodes, ``max_iterations`` steps: bounded per call.
@@ -74,6 +81,12 @@ class LoopParams:
     drift_xy_per_m: float
     drift_yaw_per_m: float
     correlative_min_score: float
+    #: wide search (see the module doc): at every k-th node whose local search found nothing (0 = off)
+    loop_global_every: int
+    loop_global_max_radius: float
+    loop_global_candidates: int
+    search_global_resolution: float
+    search_global_window_xy: float
     optimize_every: int
     #: an incremental solve stops after the step that ends past this (s; 0 = no time bound)
     optimize_max_seconds: float
@@ -102,6 +115,7 @@ class _Pending:
     info: np.ndarray
     delta: np.ndarray  # the correction it implies, in the frame of node_j
     made: int
+    wide: bool = False  # found by the wide search (its partner is looked for where it says we are)
 
 
 class LoopCloser:
@@ -123,6 +137,7 @@ class LoopCloser:
         self.solve_seconds: List[float] = []
         self._since_opt = 0
         self._dirty = False
+        self._wide_cursor = -1
 
     # -- input -------------------------------------------------------------------------------------
     def add(self, stamp: float, odom_pose: Sequence[float], points: np.ndarray) -> bool:
@@ -205,9 +220,11 @@ class LoopCloser:
         ref = Reference.from_tables(tables)
         return ref, np.concatenate([t[:, :2] for t in tables]) if tables else np.zeros((0, 2))
 
-    def verify(self, k: int, j: int) -> Tuple[Optional[IcpResult], str]:
-        """Match node ``j``'s scan onto node ``k``'s submap from the graph's guess; (result, "") when
-        it passes score, degeneracy and covariance checks, else (result or None, reason)."""
+    def verify(self, k: int, j: int, guess: Optional[np.ndarray] = None,
+               wide: Optional[correlative.CorrelativeParams] = None) -> Tuple[Optional[IcpResult], str]:
+        """Match node ``j``'s scan onto node ``k``'s submap from ``guess`` (default the graph's);
+        (result, "") when it passes score, degeneracy and covariance checks, else (result or None,
+        reason). ``wide``: search that window first (the wide search), then as usual."""
         prm = self.params
         q = self.nodes[j].points.astype(np.float64)
         q = q[np.isfinite(q[:, 0]) & np.isfinite(q[:, 1])]
@@ -216,9 +233,16 @@ class LoopCloser:
         ref, ref_pts = self._reference(k)
         if ref_pts.shape[0] < 20:
             return None, "few_map_points"
-        guess = se2.between(self.graph.poses[k], self.graph.poses[j])
+        if guess is None:
+            guess = se2.between(self.graph.poses[k], self.graph.poses[j])
+        if wide is not None:
+            self.counters["wide_searches"] = self.counters.get("wide_searches", 0) + 1
+            cw = correlative.match(ref_pts, q, guess, wide)
+            if cw.score < prm.correlative_min_score:
+                return None, "wide_score"
+            guess = cw.pose
         res = self.matcher.match(ref, q, guess)
-        if not res.ok or res.score < prm.loop_min_score:
+        if wide is not None or not res.ok or res.score < prm.loop_min_score:
             self.counters["correlative"] += 1
             c = correlative.match(ref_pts, q, guess, prm.search)
             if c.score < prm.correlative_min_score:
@@ -238,26 +262,85 @@ class LoopCloser:
     def _detect(self, j: int) -> None:
         prm = self.params
         self.pending = [p for p in self.pending if j - p.made <= prm.loop_pending_nodes]
+        found = False
         for k in self.candidates(j):
-            self.counters["loops_tried"] += 1
-            res, why = self.verify(k, j)
-            if why or res is None:
-                self._reject(why or "no_result")
-                continue
-            z = res.pose
-            info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
-            delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
-            cand = _Pending(k, j, z, info, delta, j)
-            small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
-            partner = next((p for p in self.pending if p.node_j != j and self._agree(p, cand)), None)
-            if small or partner is not None:
-                self._accept(cand)
-                if partner is not None:
-                    self._accept(partner)
-                    self.pending.remove(partner)
-            else:
-                self.pending.append(cand)
-                self.counters["loops_pending"] = self.counters.get("loops_pending", 0) + 1
+            found = self._try(k, j) or found
+        if prm.loop_global_every <= 0 or found:
+            return
+        for p in [p for p in self.pending if p.wide and p.node_j != j]:
+            follow = self._follow(p, j)
+            if follow is not None and self._try(follow[0], j, guess=follow[1]):
+                return
+        if j % prm.loop_global_every == 0:
+            wide = replace(prm.search, resolution=max(prm.search.resolution, prm.search_global_resolution),
+                           window_xy=max(prm.search.window_xy, prm.search_global_window_xy))
+            for k, guess in self.wide_candidates(j):
+                if self._try(k, j, guess=guess, wide=wide):
+                    return
+
+    def _try(self, k: int, j: int, guess: Optional[np.ndarray] = None,
+             wide: Optional[correlative.CorrelativeParams] = None) -> bool:
+        """Verify one candidate and decide (accept, wait for a partner, reject); True unless rejected."""
+        prm = self.params
+        self.counters["loops_tried"] += 1
+        res, why = self.verify(k, j, guess, wide)
+        if why or res is None:
+            self._reject(why or "no_result")
+            return False
+        z = res.pose
+        info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
+        delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
+        cand = _Pending(k, j, z, info, delta, j, wide=wide is not None)
+        small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
+        partner = next((p for p in self.pending if p.node_j != j and self._agree(p, cand)), None)
+        if (small and wide is None) or partner is not None:
+            self._accept(cand)
+            if partner is not None:
+                self._accept(partner)
+                self.pending.remove(partner)
+        else:
+            self.pending.append(cand)
+            self.counters["loops_pending"] = self.counters.get("loops_pending", 0) + 1
+        return True
+
+    def wide_candidates(self, j: int) -> List[Tuple[int, np.ndarray]]:
+        """Older nodes beyond the local radius but within the wide one, each with the guess that
+        node ``j`` stands at it (the graph's relative yaw: drift moves a place by metres, its
+        heading by much less), taken in turns along the trajectory (a cursor that moves on with
+        each search: by the graph, the nearest is no likelier than any other to be the place)."""
+        prm = self.params
+        travel = np.array([n.travel for n in self.nodes[:j]])
+        old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
+        if old.size == 0:
+            return []
+        X = self.graph.pose_array()
+        d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
+        grow = prm.loop_radius + prm.loop_radius_per_m * (self.nodes[j].travel - travel[old])
+        near = old[(d >= np.minimum(grow, prm.loop_max_radius)) & (d < np.minimum(grow, prm.loop_global_max_radius))]
+        near = near[near % max(1, 2 * prm.loop_submap_nodes + 1) == 0]  # one per submap width
+        if near.size == 0:
+            return []
+        first = int(np.searchsorted(near, self._wide_cursor, side="right")) % near.size
+        picked = [int(near[(first + m) % near.size]) for m in range(min(prm.loop_global_candidates, near.size))]
+        self._wide_cursor = picked[-1]
+        return [(k, np.array([0.0, 0.0, float(se2.wrap(X[j, 2] - X[k, 2]))])) for k in picked]
+
+    def _follow(self, p: _Pending, j: int) -> Optional[Tuple[int, np.ndarray]]:
+        """Where pending wide match ``p`` says node ``j`` is: the older node nearest that place and
+        the guess of ``j`` from it (None when no older node is within the local radius)."""
+        prm = self.params
+        X = self.graph.pose_array()
+        there = se2.compose(se2.compose(X[p.node_i], p.z), se2.between(X[p.node_j], X[j]))
+        travel = np.array([n.travel for n in self.nodes[:j]])
+        old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
+        if old.size == 0:
+            return None
+        d = np.hypot(X[old, 0] - there[0], X[old, 1] - there[1])
+        m = int(np.argmin(d))
+        if d[m] > prm.loop_radius:
+            return None
+        k = int(old[m])
+        return k, se2.between(X[k], there)
 
     def _agree(self, a: _Pending, b: _Pending) -> bool:
         """Two matches imply the same correction (compared at ``b``'s node, moved along the chain)."""

@@ -43,6 +43,11 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     drift_xy_per_m: Annotated[float, doc("expected odometry drift per metre (the kernel's gate)", gt=0)] = 0.03
     drift_yaw_per_m: Annotated[float, doc("expected yaw drift per metre (the kernel's gate)", "rad", gt=0)] = 0.005
     correlative_min_score: Annotated[float, doc("the correlative search's best must score at least this", ge=0, le=1)] = 0.4
+    loop_global_every: Annotated[int, doc("wide search at every k-th node whose local search found nothing (0 = off)", ge=0)] = 0
+    loop_global_max_radius: Annotated[float, doc("wide search: candidates out to this (the radius law of loop_radius, this cap)", "m", gt=0)] = 50.0
+    loop_global_candidates: Annotated[int, doc("wide search: candidates tried per node (in turns along the trajectory)", ge=1)] = 3
+    search_global_resolution: Annotated[float, doc("wide search: correlative grid cell", "m", gt=0)] = 0.25
+    search_global_window_xy: Annotated[float, doc("wide search: the correlative window around the old node itself", "m", gt=0)] = 8.0
     optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10
     optimize_max_seconds: Annotated[float, doc("live: an incremental solve stops after the step that ends past this (0 = no bound; scout replay: none)", "s", ge=0)] = 0.5
     queue_depth: Annotated[int, doc("live: registered scans waiting for the back end's worker (oldest skipped, counted)", ge=1)] = 100
