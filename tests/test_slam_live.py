@@ -119,3 +119,29 @@ def test_handheld_demo_closes_its_loop(tmp_path: Path) -> None:
     assert after <= before + ATE_TOLERANCE_M, (before, after)
     meta = json.loads((session / "session.json").read_text())
     assert meta["slam"]["map_rebuilt"] is True
+
+
+def test_correct_carries_every_pose_by_its_nodes_correction() -> None:
+    """A live save corrects the session's own trajectory (every scan, also those the worker
+    skipped): each pose moves with the newest node not after it."""
+    from algos import se2
+    from algos.loops import LoopCloser
+    from runtime.pipeline2d import icp_params
+    from runtime.settings.odometry import OdometrySettings
+    from runtime.settings.slam import SlamSettings
+    from runtime.tasks.mapping.slam import loop_params
+
+    od = OdometrySettings()
+    c = LoopCloser(loop_params(SlamSettings(enabled=True, loop_every=0), od), icp_params(od))
+    pts = np.column_stack([np.cos(np.linspace(0, 3, 50)), np.sin(np.linspace(0, 3, 50))]) * 5
+    for k in range(4):
+        c.add(float(k), (0.6 * k, 0.0, 0.0), pts)
+    stamps = np.array([-1.0, 0.5, 2.0, 2.5, 9.0])
+    odo = np.array([[-0.1, 0, 0], [0.3, 0, 0], [1.2, 0, 0], [1.5, 0.1, 0.2], [2.0, 0, 0]])
+    assert np.allclose(c.correct(stamps, odo), odo)  # no loop: the graph is the odometry
+    c.graph.poses[2] = np.array([1.2, 0.5, 0.1])  # as if a solve moved node 2 (stamp 2.0)
+    out = c.correct(stamps, odo)
+    assert np.allclose(out[:2], odo[:2])
+    moved = se2.compose(c.graph.poses[2], se2.between(np.array([1.2, 0, 0]), odo[2:4]))
+    assert np.allclose(out[2:4], moved)
+    assert np.allclose(out[4], se2.compose(c.graph.poses[3], se2.between(np.array([1.8, 0, 0]), odo[4])))

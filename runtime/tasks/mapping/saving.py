@@ -133,7 +133,8 @@ async def save(m: "MappingSession", why: str) -> Dict[str, Any]:
             if snap is not None:
                 odometry, traj = traj, snap.trajectory
                 grid = snap.grid if snap.grid is not None else grid
-                meta["slam"] = dict(snap.status, map_rebuilt=snap.grid is not None, snapshot_s=round(time.perf_counter() - t0, 4))
+                meta["slam"] = dict(snap.status, map_rebuilt=snap.grid is not None, worker=m.slam.status()["worker"],
+                                    snapshot_s=round(time.perf_counter() - t0, 4))
             res = await m.in_worker(
                 save_job, folder, grid, traj, meta, s.occupied_thresh, s.free_thresh, s.save_png, s.png_compression,
                 s.mcap_max_bytes if s.mcap else 0, m.mcap_extras() if s.mcap else None, odometry,
