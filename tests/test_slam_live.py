@@ -145,3 +145,46 @@ def test_correct_carries_every_pose_by_its_nodes_correction() -> None:
     moved = se2.compose(c.graph.poses[2], se2.between(np.array([1.2, 0, 0]), odo[2:4]))
     assert np.allclose(out[2:4], moved)
     assert np.allclose(out[4], se2.compose(c.graph.poses[3], se2.between(np.array([1.8, 0, 0]), odo[4])))
+
+
+def test_wide_candidates_take_turns_beyond_the_local_radius() -> None:
+    """The wide search's candidates: older nodes further than the local radius (capped at
+    loop_max_radius) but within the grown one, one per submap width, in turns along the trajectory,
+    each with the guess "at that node's place, with the graph's relative heading"."""
+    from algos import se2
+    from algos.loops import LoopCloser
+    from runtime.pipeline2d import icp_params
+    from runtime.settings.odometry import OdometrySettings
+    from runtime.settings.slam import SlamSettings
+    from runtime.tasks.mapping.slam import loop_params
+
+    od = OdometrySettings()
+    s = SlamSettings(enabled=True, loop_every=0, node_distance=0.9, loop_radius_per_m=0.5, loop_global_every=1,
+                     loop_global_candidates=3, loop_submap_nodes=2)
+    c = LoopCloser(loop_params(s, od), icp_params(od))
+    pts = np.zeros((10, 2))
+    # out 40 m along y = 0, across 20 m, back along y = 20: the last node is 20 m from the first
+    path = [(float(x), 0.0, 0.0) for x in range(41)] + [(40.0, float(y), np.pi / 2) for y in range(1, 20)]
+    path += [(float(x), 20.0, np.pi) for x in range(40, -1, -1)]
+    for k, p in enumerate(path):
+        c.add(float(k), p, pts)
+    j = len(c.nodes) - 1
+    X = c.graph.pose_array()
+    seen = []
+    for _ in range(4):
+        got = c.wide_candidates(j)
+        assert len(got) == 3
+        for k, guess in got:
+            d = float(np.hypot(*(X[k, :2] - X[j, :2])))
+            grow = 2.0 + 0.5 * (c.nodes[j].travel - c.nodes[k].travel)
+            assert k % 5 == 0 and 15.0 <= d < min(grow, 50.0)
+            assert np.allclose(guess, [0.0, 0.0, se2.wrap(X[j, 2] - X[k, 2])])
+        seen.append([k for k, _ in got])
+    travel = np.array([n.travel for n in c.nodes[:j]])
+    d = np.hypot(X[:j, 0] - X[j, 0], X[:j, 1] - X[j, 1])
+    grow = 2.0 + 0.5 * (c.nodes[j].travel - travel)
+    eligible = [k for k in range(j) if k % 5 == 0 and c.nodes[j].travel - travel[k] >= 15.0
+                and 15.0 <= d[k] < min(grow[k], 50.0)]
+    assert len(eligible) > 6
+    # in turns: each call goes on after the last node the previous one tried, wrapping around
+    assert seen == [[eligible[(3 * n + m) % len(eligible)] for m in range(3)] for n in range(4)]
