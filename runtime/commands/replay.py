@@ -234,7 +234,9 @@ def _replay_2d(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
     if cfg.slam.enabled:
         from runtime.tasks.mapping.slam import SlamBackend
 
-        backend = SlamBackend(cfg.slam, cfg.odometry)
+        # Offline no solve stalls anything, and a time bound would make the result depend on the
+        # machine's load: replays solve without [slam] optimize_max_seconds (the live worker's bound).
+        backend = SlamBackend(msgspec.structs.replace(cfg.slam, optimize_max_seconds=0.0), cfg.odometry)
     map_time = [0.0]
 
     def map_hook(reg: Any) -> None:
@@ -264,6 +266,7 @@ def _write_run(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
     session.json in one atomic commit; then the summary lines and the folder on stdout."""
     from drivers.formats import atomic, tum
     from runtime import mapsave
+    from runtime.tasks.mapping.slam import ODOMETRY_TUM
 
     st, P = res["stamps"], res["poses"]
     info = source.info() if hasattr(source, "info") else {}
@@ -276,7 +279,7 @@ def _write_run(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
     try:
         folder = run_folder(Path(args.out), _input_name(path))
         if backend is not None:
-            atomic.atomic_write(folder / "odometry.tum", tum.encode_tum(odo_traj))
+            atomic.atomic_write(folder / ODOMETRY_TUM, tum.encode_tum(odo_traj))
         if mapper is None:
             atomic.atomic_write(folder / "trajectory.tum", tum.encode_tum(traj))
     except (OSError, atomic.MapSaveError) as e:
