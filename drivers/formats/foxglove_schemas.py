@@ -219,7 +219,7 @@ def _step(sizes: Sequence[np.ndarray], budget: float) -> int:
 
 def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float, traj: np.ndarray,
                  max_bytes: int, sensors: Sequence[Tuple[str, Sequence[float], float]] = (),
-                 extras: Optional[SessionExtras] = None) -> Optional[bytes]:
+                 extras: Optional[SessionExtras] = None) -> Optional[bytearray]:
     """A mapping session as MCAP. Foxglove's schemas: ``/map`` (foxglove.Grid, the saved map),
     ``/trajectory`` (foxglove.PosesInFrame, every pose), ``/tf`` (map -> odom, then odom -> base_link
     over time), ``/tf_static`` (base_link -> each of ``sensors``: ``(frame, xyz, yaw)``), and with
@@ -278,6 +278,10 @@ def session_mcap(pgm: np.ndarray, origin: Tuple[float, float], resolution: float
                                                                (traj[i, 1], traj[i, 2], 0.0), traj[i, 3])))
              for i in _every(n, step)]
     timed += [(ns(msgs[i][0]), ch[topic], msgs[i][1]) for topic, _, msgs in streams for i in _every(len(msgs), step)]
-    for t, c, data in sorted(timed, key=lambda m: m[0]):  # in log-time order (stable: a topic keeps its order)
+    del streams  # (the messages thinned out go now, not after the file is built)
+    timed.sort(key=lambda m: m[0])  # in log-time order (stable: a topic keeps its order)
+    for k in range(len(timed)):
+        t, c, data = timed[k]
+        timed[k] = None  # type: ignore[call-overload]  (each message leaves memory once it is in the file)
         w.add_message(c, t, data)
     return w.finish()

@@ -93,8 +93,11 @@ class McapWriter:
         self._t1 = max(self._t1, log_time)
         self._messages += 1
 
-    def finish(self) -> bytes:
-        """The file: data end, summary (schemas, channels, statistics), summary offsets, footer."""
+    def finish(self) -> bytearray:
+        """The file: data end, summary (schemas, channels, statistics), summary offsets, footer.
+
+        Returned as the writer's own buffer, not a ``bytes`` copy: a session's file is tens of MB,
+        and the copy was one more of them at every save (``scout bench memory``, issue 15)."""
         if self._done:
             raise RuntimeError("finish() called twice")
         self._done = True
@@ -121,4 +124,4 @@ class McapWriter:
         crc = zlib.crc32(bytes(buf[summary_start:]) + footer_head)
         buf += footer_head + struct.pack("<I", crc)
         buf += MAGIC
-        return bytes(buf)
+        return buf
