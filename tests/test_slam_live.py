@@ -99,8 +99,10 @@ def test_worker_survives_a_failing_scan() -> None:
 def test_handheld_demo_closes_its_loop(tmp_path: Path) -> None:
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     p = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", "demo", "--speed", "3", "--json", "--out", str(tmp_path / "maps")],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
+        # at speed 1: the WT61C twin does not speed up, and at speed 3 on a loaded machine the walk's
+        # odometry sometimes drifted past the loop's candidate radius (no loop tried at all)
+        [sys.executable, "-m", "runtime.cli", "demo", "--json", "--out", str(tmp_path / "maps")],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     s = json.loads(p.stdout)
