@@ -12,7 +12,9 @@ are all inside the measurement.
 The service's RSS is sampled from /proc every ``--interval`` s; reported: the peak (VmHWM, which also
 catches peaks between samples), the RSS at the end, and the slope of the RSS over the second half of
 the run (MB per 10 minutes; the first half contains the start-up and the map's first growth).
-Budgets (BRIEF §4): <= 150 MB for the handheld profile, <= 300 MB with the Mid-360.
+Budgets (BRIEF §4): <= 150 MB for the handheld profile, <= 300 MB with the Mid-360. ``--profile lio``
+runs ``config/handheld-3d.toml`` instead (the Mid-360 twin alone, the 3D odometry task on it; its session
+is saved at shutdown, so no mapping session is started), budget 300 MB.
 """
 
 from __future__ import annotations
@@ -51,21 +53,24 @@ NAME = "memory"
 BUDGET = "peak RSS of scout run after --seconds (default 600) with a mapping session: handheld <= 150 MB, with the Mid-360 <= 300 MB"
 EXPLICIT_ONLY = True  # ten minutes per profile by default
 
-BUDGETS_MB = {"handheld": 150.0, "mid360": 300.0}
+BUDGETS_MB = {"handheld": 150.0, "mid360": 300.0, "lio": 300.0}
+
+#: The shipped profile each bench profile runs.
+PROFILE_FILES = {"handheld": "config/handheld.toml", "mid360": "config/handheld.toml", "lio": "config/handheld-3d.toml"}
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=positive_float, default=600.0, help="run length per profile (default 600 s)")
-    p.add_argument("--profile", choices=("handheld", "mid360", "both"), default="both", help="which profile(s)")
+    p.add_argument("--profile", choices=("handheld", "mid360", "lio", "both"), default="both", help="which profile(s)")
     p.add_argument("--interval", type=positive_float, default=1.0, help="RSS sampling period (s)")
     p.add_argument("--no-mapping", action="store_true", help="do not start a mapping session")
 
 
-def service_config(tmp: Path, ep: Dict[str, Any]) -> str:
-    """config/handheld.toml with the twins' endpoints; everything else as shipped."""
+def service_config(tmp: Path, ep: Dict[str, Any], profile_file: str = "config/handheld.toml") -> str:
+    """The shipped ``profile_file`` with the twins' endpoints; everything else as shipped."""
     from runtime import config as config_mod
 
-    data = config_mod.tomllib.loads(source_file("config/handheld.toml", "a checkout's config/handheld.toml (run from it)").read_text())
+    data = config_mod.tomllib.loads(source_file(profile_file, f"a checkout's {profile_file} (run from it)").read_text())
     shipped = data.get("devices", {})
     devices = real_device_tables(ep)
     for name, table in devices.items():
@@ -114,11 +119,13 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
     from runtime.bench._twins import Twins
 
     twins = await Twins.spawn(
-        str(tmp), motion="handheld", wt61c=True, lakibeam=f"{private_loopback(1)}:{free_udp_port()}",
-        livox=private_loopback(2) if profile == "mid360" else "",
+        str(tmp), motion="handheld", wt61c=profile != "lio",
+        lakibeam="" if profile == "lio" else f"{private_loopback(1)}:{free_udp_port()}",
+        livox=private_loopback(2) if profile in ("mid360", "lio") else "",
     )
+    mapping = mapping and profile != "lio"  # the 3D task saves its own session at shutdown
     cfg_path = tmp / "scout.toml"
-    cfg_path.write_text(service_config(tmp, twins.endpoints))
+    cfg_path.write_text(service_config(tmp, twins.endpoints, PROFILE_FILES[profile]))
     sock = str(tmp / "ctl.sock")
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
@@ -156,6 +163,7 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
             "loop_stall_ms": st.get("loop_stall_ms"),
             "devices": {n: {"state": d.get("state"), "rate_hz": d.get("rate_hz")} for n, d in (st.get("devices") or {}).items()},
             "mapping": {k: (st.get("mapping") or {}).get(k) for k in ("state", "scans", "counters", "grid")},
+            "lio": st.get("lio"),
         }
     finally:
         if proc.returncode is None:
