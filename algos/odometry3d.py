@@ -95,10 +95,24 @@ class Odometry3D:
         self.frames = 0
         self.keyframes = 0
 
-    def prediction(self, imu_rotation: Optional[np.ndarray] = None) -> np.ndarray:
+    def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None) -> np.ndarray:
         """The prior of the next pose: constant velocity, with the IMU's frame-to-frame rotation
-        (sensor frame, previous -> current) in place of the last rotation when given."""
+        (sensor frame, previous -> current) in place of the last rotation when given.
+
+        With ``stamp`` (the next frame's) the last motion is taken per second and scaled to the time
+        since the last frame: a live stream whose frames are skipped latest-wins has irregular gaps
+        (0.1 s, then 1.4 s, then 0.3 s on a loaded host), and repeating a 1.4 s motion over the next
+        0.3 s put the prior 1.4 m ahead, beyond the correspondence reach: in a corridor the frame
+        then locked on there (issue 17, the 180 s demo's metres of ATE). Without it the motion is
+        per frame, right for keyframe folders (frames spaced by motion, not by time: on the Avia
+        keyframes, whose gaps run from 0.1 to 13 s, the time-scaled prior gave ATE 2.3 m, not 0.15)."""
         d = self.delta.copy()
+        if stamp is not None and len(self.stamps) >= 2:
+            span = self.stamps[-1] - self.stamps[-2]
+            if span > 0:
+                r = (float(stamp) - self.stamps[-1]) / span
+                d[:3, 3] *= r
+                d[:3, :3] = se3.so3_exp(se3.so3_log(d[:3, :3]) * r)
         if imu_rotation is not None:
             d[:3, :3] = imu_rotation
         return self.pose @ d
@@ -123,10 +137,12 @@ class Odometry3D:
         return (self.p.keyframe_distance > 0 and moved >= self.p.keyframe_distance) or (
             self.p.keyframe_angle > 0 and turned >= self.p.keyframe_angle)
 
-    def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None) -> Frame3D:
-        """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it)."""
+    def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None,
+                time_scaled: bool = False) -> Frame3D:
+        """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it);
+        ``time_scaled``: the frames are samples of a continuous stream (see :meth:`prediction`)."""
         frame, source, fi = self.preprocess(points)
-        pred = self.prediction(imu_rotation)
+        pred = self.prediction(imu_rotation, stamp if time_scaled else None)
         sigma = self.threshold.sigma
         if self.map.empty or source.shape[0] < 6:
             pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf) if not self.map.empty else np.zeros((6, 6)), 0, 0, 0.0

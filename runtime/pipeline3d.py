@@ -88,10 +88,11 @@ class Pipeline3D:
         self.run.counters.update(frames=0, keyframes=0, empty=0)
 
     def feed(self, points: np.ndarray, stamp: float, intensity: Optional[np.ndarray] = None,
-             imu_rotation: Optional[np.ndarray] = None) -> Frame3D:
-        """Process one frame (sensor-frame points); CPU time of the odometry step is recorded."""
+             imu_rotation: Optional[np.ndarray] = None, time_scaled: bool = False) -> Frame3D:
+        """Process one frame (sensor-frame points); CPU time of the odometry step is recorded.
+        ``time_scaled``: a continuous stream's frame (:meth:`algos.odometry3d.Odometry3D.prediction`)."""
         c0 = time.process_time()
-        f = self.run.odometry.process(points, stamp, imu_rotation)
+        f = self.run.odometry.process(points, stamp, imu_rotation, time_scaled)
         self.run.cpu_s.append(time.process_time() - c0)
         self.run.counters["frames"] += 1
         if f.keyframe and f.frame_world.shape[0]:

@@ -126,7 +126,8 @@ class LioRunner:
             if span is not None:
                 R = gyro_orientations(span[0], span[1], self.bias)
                 imu_rot = _between(span[0], R, self.prev_ref, t_ref)
-        f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot)
+        # a continuous stream with latest-wins gaps: the constant velocity is per second
+        f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot, time_scaled=True)
         self.prev_ref = t_ref
         self.counters["frames"] += 1
         self.last_cpu_ms = (time.process_time() - c0) * 1000.0

@@ -1,0 +1,60 @@
+"""issue 17: the handheld-3d demo's walk offline (runtime.sim.lio_walk: the Mid-360 twin's bytes, the real
+decoder, the lio task's runner; no sockets, no clock), with the irregular frame gaps a loaded live run
+leaves (latest-wins skips), and the time-scaled constant-velocity prior that keeps them harmless.
+
+The 180 s live demo's ATE of 0.74-3.5 m came from those gaps: the prior repeated the last frame-to-frame
+motion whatever the time since, so after a 1.4 s gap the next frame (0.3 s later) was predicted 1.4 m
+ahead, beyond the correspondence reach, and in the first corridor it locked on there (a live run's
+skip pattern replayed offline: 4.45 m over 60 s before the fix, 0.034 m after; its whole 180 s 0.019 m).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Sequence, Set
+
+import numpy as np
+
+from algos import se3
+from algos.odometry3d import Odometry3D
+from runtime.pipeline3d import odometry_params
+from runtime.settings.lio import LioSettings
+from runtime.sim.lio_walk import demo_profile_config, run_walk
+
+
+def test_prediction_is_per_second_for_a_stream_and_per_frame_for_keyframes() -> None:
+    odo = Odometry3D(odometry_params(LioSettings()))
+    step = np.eye(4)
+    step[:3, :3] = se3.so3_exp(np.array([0.0, 0.0, 0.1]))
+    step[:3, 3] = [0.12, 0.0, 0.0]  # 1.2 m/s and 1 rad/s over 0.1 s
+    odo.stamps, odo.poses = [0.0, 0.1], [np.eye(4), step]
+    odo.pose, odo.delta = step, step
+    per_frame = odo.prediction()
+    assert np.allclose(per_frame, step @ step)
+    d = se3.inv(step) @ odo.prediction(stamp=0.4)  # 0.3 s after the last frame: three times the motion
+    assert np.allclose(d[:3, 3], [0.36, 0.0, 0.0], atol=1e-9)
+    assert np.allclose(se3.so3_log(d[:3, :3]), [0.0, 0.0, 0.3], atol=1e-9)
+    imu = se3.so3_exp(np.array([0.0, 0.0, -0.2]))
+    assert np.allclose((se3.inv(step) @ odo.prediction(imu, stamp=0.4))[:3, :3], imu)  # the IMU's rotation wins
+
+
+def _keep(cycle: Sequence[int], start: int, n: int = 1000) -> Set[int]:
+    """Cloud indices a loaded live run registers: all of the first ``start`` (at rest), then gaps
+    of ``cycle`` clouds, repeated."""
+    out, i = set(range(start)), start
+    for gap in itertools.cycle(cycle):
+        if i >= n:
+            return out
+        out.add(i)
+        i += gap
+    return out
+
+
+def test_irregular_skips_do_not_throw_the_walk_off() -> None:
+    # Measured (shared 2-core machine, deterministic): ATE 0.0138 m (max 0.032 m) over 41 frames;
+    # with the per-frame prior 2.0 m (max 6.9 m) - the first leg of the walk, a corridor, with gaps
+    # of 1.4, 0.3, 1.5, 0.1 and 0.5 s as a live run on a loaded host had them.
+    keep = _keep([14, 3, 15, 1, 5], start=40)
+    r = run_walk(demo_profile_config(), 13.0, lambda i, t: i in keep)
+    assert r.runner.counters["deskew_imu"] == len(r.stamps) >= 35
+    assert r.score["ate_rmse_m"] <= 0.05, r.score
