@@ -17,7 +17,8 @@ Per frame (points in the sensor frame, one stamp):
    registered): KISS-ICP's two voxel sizes, 0.5 and 1.5;
 3. prediction = last pose composed with the last frame-to-frame motion (constant velocity), its
    rotation replaced by the IMU's when the caller gives one;
-4. :func:`algos.register3d.register` against the map with the adaptive threshold;
+4. :func:`algos.register3d.register` against the map with the adaptive threshold; a registration that
+   matched fewer than ``min_inliers`` points is rejected (the prediction stands, the map skips it);
 5. on a keyframe (moved ``keyframe_distance`` m or turned ``keyframe_angle`` rad since the last
    one; 0 and 0 make every frame one) ``frame`` is added to the :class:`algos.voxelmap.VoxelMap`
    (``voxel_size``, ``max_points_per_voxel``, radius ``map_distance``).
@@ -26,13 +27,18 @@ Per frame (points in the sensor frame, one stamp):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 
 from algos import se3
 from algos.register3d import AdaptiveThreshold, RegisterParams, ThresholdParams, register
 from algos.voxelmap import VoxelMap, voxel_downsample
+
+#: Shortest time between two frames that a velocity is taken from (s): a partial frame closed early
+#: (a loaded host, lost packets) can end a few ms after the previous one, and the registration noise
+#: over that span, as a velocity, would throw the next time-scaled prediction metres off.
+MIN_VELOCITY_SPAN = 0.02
 
 
 @dataclass(frozen=True)
@@ -58,6 +64,7 @@ class Odometry3DParams:
     prior_translation: float
     keyframe_distance: float
     keyframe_angle: float
+    min_inliers: int
 
 
 @dataclass(frozen=True)
@@ -94,28 +101,39 @@ class Odometry3D:
         self.poses: List[np.ndarray] = []
         self.frames = 0
         self.keyframes = 0
+        #: frames whose registration matched fewer than ``min_inliers`` points (the prediction was kept)
+        self.rejected = 0
+        #: the last motion per second in the sensor frame, ``(v m/s, w rad/s)`` (time-scaled prediction)
+        self.velocity: Tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))
 
     def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None) -> np.ndarray:
         """The prior of the next pose: constant velocity, with the IMU's frame-to-frame rotation
         (sensor frame, previous -> current) in place of the last rotation when given.
 
-        With ``stamp`` (the next frame's) the last motion is taken per second and scaled to the time
-        since the last frame: a live stream whose frames are skipped latest-wins has irregular gaps
-        (0.1 s, then 1.4 s, then 0.3 s on a loaded host), and repeating a 1.4 s motion over the next
-        0.3 s put the prior 1.4 m ahead, beyond the correspondence reach: in a corridor the frame
+        With ``stamp`` (the next frame's) the velocity is per second (:attr:`velocity`) and carried over
+        the time since the last frame: a live stream whose frames are skipped latest-wins has irregular
+        gaps (0.1 s, then 1.4 s, then 0.3 s on a loaded host), and repeating a 1.4 s motion over the
+        next 0.3 s put the prior 1.4 m ahead, beyond the correspondence reach: in a corridor the frame
         then locked on there (issue 17, the 180 s demo's metres of ATE). Without it the motion is
         per frame, right for keyframe folders (frames spaced by motion, not by time: on the Avia
         keyframes, whose gaps run from 0.1 to 13 s, the time-scaled prior gave ATE 2.3 m, not 0.15)."""
         d = self.delta.copy()
-        if stamp is not None and len(self.stamps) >= 2:
-            span = self.stamps[-1] - self.stamps[-2]
-            if span > 0:
-                r = (float(stamp) - self.stamps[-1]) / span
-                d[:3, 3] *= r
-                d[:3, :3] = se3.so3_exp(se3.so3_log(d[:3, :3]) * r)
+        if stamp is not None and self.stamps:
+            dt = float(stamp) - self.stamps[-1]
+            v, w = self.velocity
+            d[:3, :3] = se3.so3_exp(w * dt)
+            d[:3, 3] = v * dt
         if imu_rotation is not None:
             d[:3, :3] = imu_rotation
         return self.pose @ d
+
+    def _update_velocity(self, stamp: float) -> None:
+        """The per-second body-frame velocity ``(v, w)`` of the last motion, kept from before when the
+        frames are closer than :data:`MIN_VELOCITY_SPAN`."""
+        if self.stamps:
+            span = float(stamp) - self.stamps[-1]
+            if span >= MIN_VELOCITY_SPAN:
+                self.velocity = (self.delta[:3, 3] / span, se3.so3_log(self.delta[:3, :3]) / span)
 
     def preprocess(self, points: np.ndarray) -> tuple:
         """``(frame, source, frame_index)`` of a raw frame (see the module doc, steps 1-2);
@@ -144,8 +162,9 @@ class Odometry3D:
         frame, source, fi = self.preprocess(points)
         pred = self.prediction(imu_rotation, stamp if time_scaled else None)
         sigma = self.threshold.sigma
-        if self.map.empty or source.shape[0] < 6:
-            pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf) if not self.map.empty else np.zeros((6, 6)), 0, 0, 0.0
+        rejected = False
+        if self.map.empty:
+            pose, cov, its, n_in, rms = pred, np.zeros((6, 6)), 0, 0, 0.0
         else:
             reach = min(3.0 * sigma, self.p.voxel_size * self.p.neighbour_reach)
             normals = None
@@ -153,12 +172,23 @@ class Odometry3D:
                 self.map.estimate_normals(self.p.normal_neighbours, self.p.planarity)
                 normals = self.map.normals
             r = register(source, self.map.tree(), self.map.points, pred, reach, sigma * self.p.kernel_ratio, self._reg,
-                         normals)
-            pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
-            self.threshold.update(se3.inv(pred) @ pose)
+                         normals) if source.shape[0] >= 6 else None
+            rejected = r is None or r.inliers < self.p.min_inliers
+            if rejected:
+                # Too little matched to trust (a partial frame closed early on a loaded host: 2,688 of
+                # ~20,000 points, 12 matches, registered 0.45 m off and, added to the map, pulled the
+                # next frames 1.8 m): the prediction stands, the map does not take the frame.
+                pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf), (r.iterations if r else 0), \
+                    (r.inliers if r else 0), (r.rms if r else 0.0)
+                self.rejected += 1
+            else:
+                assert r is not None
+                pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
+                self.threshold.update(se3.inv(pred) @ pose)
         self.delta = se3.inv(self.pose) @ pose
+        self._update_velocity(stamp)
         self.pose = pose
-        key = self._is_keyframe(pose)
+        key = not rejected and self._is_keyframe(pose)
         fw = se3.transform(pose, frame) if key else np.zeros((0, 3))
         if key:
             self.map.update(fw, pose[:3, 3])

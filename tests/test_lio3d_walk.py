@@ -20,6 +20,7 @@ from algos.odometry3d import Odometry3D
 from runtime.pipeline3d import odometry_params
 from runtime.settings.lio import LioSettings
 from runtime.sim.lio_walk import demo_profile_config, run_walk
+from tests.test_lio3d_registration import _room
 
 
 def test_prediction_is_per_second_for_a_stream_and_per_frame_for_keyframes() -> None:
@@ -29,6 +30,7 @@ def test_prediction_is_per_second_for_a_stream_and_per_frame_for_keyframes() -> 
     step[:3, 3] = [0.12, 0.0, 0.0]  # 1.2 m/s and 1 rad/s over 0.1 s
     odo.stamps, odo.poses = [0.0, 0.1], [np.eye(4), step]
     odo.pose, odo.delta = step, step
+    odo.velocity = (np.array([1.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))  # per second, as process sets it
     per_frame = odo.prediction()
     assert np.allclose(per_frame, step @ step)
     d = se3.inv(step) @ odo.prediction(stamp=0.4)  # 0.3 s after the last frame: three times the motion
@@ -58,3 +60,27 @@ def test_irregular_skips_do_not_throw_the_walk_off() -> None:
     r = run_walk(demo_profile_config(), 13.0, lambda i, t: i in keep)
     assert r.runner.counters["deskew_imu"] == len(r.stamps) >= 35
     assert r.score["ate_rmse_m"] <= 0.05, r.score
+
+
+def test_a_partial_frame_is_rejected_and_a_short_span_keeps_the_velocity() -> None:
+    """A frame matching fewer than ``min_inliers`` points keeps the prediction and stays out of the
+    map; a frame a few ms after the previous one (a partial frame) does not set the velocity."""
+    rng = np.random.default_rng(3)
+    room = _room(rng, 60000)
+    odo = Odometry3D(odometry_params(LioSettings(voxel_size=0.5, min_inliers=50)))
+    step = np.eye(4)
+    step[:3, 3] = [0.1, 0.0, 0.0]
+    T = np.eye(4)
+    for k in range(3):  # walking at 1 m/s
+        odo.process(se3.transform(se3.inv(T), room), 0.1 * k, time_scaled=True)
+        T = T @ step
+    v = odo.velocity[0].copy()
+    assert np.allclose(v, [1.0, 0.0, 0.0], atol=0.05)
+    n_map = len(odo.map)
+    few = se3.transform(se3.inv(T), room[:40])  # a sliver of the room: too few points to match 50
+    pred = odo.prediction(stamp=0.3)
+    f = odo.process(few, 0.3, time_scaled=True)
+    assert odo.rejected == 1 and not f.keyframe and f.frame_world.shape[0] == 0 and len(odo.map) == n_map
+    assert np.allclose(f.pose, pred) and not np.isfinite(f.covariance).any()
+    odo.process(se3.transform(se3.inv(T), room), 0.305, time_scaled=True)  # 5 ms later
+    assert np.allclose(odo.velocity[0], v)

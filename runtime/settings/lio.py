@@ -56,6 +56,10 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("the map takes a frame after this much motion since the last (0 and angle 0: every frame)", "m",
                    ge=0)] = 0.0
     keyframe_angle: Annotated[float, doc("... or this much rotation", "rad", ge=0)] = 0.0
+    min_inliers: Annotated[
+        int, doc("a registration matching fewer points is rejected: the prediction is kept and the map does not "
+                 "take the frame (a partial frame; fewest seen on full frames: 140 Avia, 243 Mid-360 twin)",
+                 ge=0)] = 50
     # -- outputs -----------------------------------------------------------------------------------
     cloud_voxel: Annotated[float, doc("cloud.pcd keeps one point per voxel of this size", "m", gt=0.01)] = 0.2
     cloud_max_points: Annotated[

@@ -178,6 +178,7 @@ class LioRunner:
         if self.pipe is not None:
             out["cpu_ms_median"] = round(self.pipe.cpu_median_ms(), 2)
             out["map_points"] = len(self.pipe.run.odometry.map)
+            out["rejected"] = self.pipe.run.odometry.rejected  # too few matches: the prediction was kept
             out["cloud_points"] = len(self.pipe.run.cloud)
         return out
 
