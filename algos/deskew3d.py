@@ -89,6 +89,40 @@ def deskew(points: np.ndarray, times: np.ndarray, t_ref: float, velocity: np.nda
     return out + dt[:, None] * np.asarray(velocity, dtype=np.float64).reshape(1, 3)
 
 
+def imu_motion(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias: np.ndarray, R0: np.ndarray,
+               t0: float, t1: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the IMU says happened from ``t0`` to ``t1``, starting at world orientation ``R0`` (a
+    gravity-aligned world, z up): ``(R_rel (3, 3) sensor frame t0 -> t1, A (3,) the velocity change,
+    D (3,) the position change less v(t0) (t1 - t0))``, both world frame and level (z 0: see the
+    comment in the code), from the specific force rotated into the world, trapezoidal over the samples
+    and the two ends (rates and forces interpolated linearly; no accelerometer bias: the Mid-360's is
+    small beside what it measures over the second or two a skipped stretch lasts).
+
+    Why the prior wants it: a frame skipped latest-wins leaves a gap of up to seconds in which a
+    walker stops at a corner and turns; constant velocity then predicts the frame a metre or more
+    past the corner, in a corridor too far for the registration to pull back. The accelerometer
+    sees the stop; with the velocity at ``t0`` from two registered poses it predicts to centimetres.
+    """
+    t = np.asarray(t_imu, dtype=np.float64)
+    g = np.asarray(gyro, dtype=np.float64).reshape(-1, 3)
+    a = np.asarray(accel, dtype=np.float64).reshape(-1, 3)
+    inner = (t > t0) & (t < t1)
+    tau = np.concatenate([[t0], t[inner], [t1]])
+    R_imu = gyro_orientations(t, g, bias)
+    R_tau = rotations_at(t, R_imu, g, bias, tau)
+    R_rel = np.einsum("ji,njk->nik", R_tau[0], R_tau)  # R(t0)^T R(tau)
+    f = np.column_stack([np.interp(tau, t, a[:, k]) for k in range(3)])
+    acc_w = np.einsum("ij,njk,nk->ni", np.asarray(R0, dtype=np.float64), R_rel, f)
+    # Level only: the vertical channel carries gravity (the accelerometer's scale and the level's
+    # error, 0.1 m/s^2 each a few tenths of a percent and degree off: 0.2 m over 2 s) and a walker's
+    # bounce; a handheld or rover moves little vertically, so z is left to the constant velocity.
+    acc_w[:, 2] = 0.0
+    h = np.diff(tau)[:, None]
+    dv = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * h * (acc_w[1:] + acc_w[:-1]), axis=0)])
+    D = np.sum(0.5 * h * (dv[1:] + dv[:-1]), axis=0)
+    return R_rel[-1], dv[-1], D
+
+
 def motion_rates(delta: np.ndarray, dt: float) -> Tuple[np.ndarray, np.ndarray]:
     """``(velocity m/s, rotation rate rad/s)`` in the sensor frame from the last frame-to-frame motion
     ``delta`` (4x4, previous -> current) over ``dt`` s; zeros when ``dt`` <= 0."""
@@ -106,4 +140,4 @@ def gravity_start(accel: np.ndarray) -> np.ndarray:
     return T
 
 
-__all__ = ["deskew", "gravity_start", "gyro_orientations", "motion_rates", "rotations_at", "so3_exp_many"]
+__all__ = ["deskew", "gravity_start", "gyro_orientations", "imu_motion", "motion_rates", "rotations_at", "so3_exp_many"]

@@ -40,6 +40,9 @@ from algos.voxelmap import VoxelMap, voxel_downsample
 #: over that span, as a velocity, would throw the next time-scaled prediction metres off.
 MIN_VELOCITY_SPAN = 0.02
 
+#: ``(R_rel (3, 3), A (3,), D (3,))``: the IMU's motion between two frames (:func:`algos.deskew3d.imu_motion`)
+ImuMotion = Tuple[np.ndarray, np.ndarray, np.ndarray]
+
 
 @dataclass(frozen=True)
 class Odometry3DParams:
@@ -105,8 +108,13 @@ class Odometry3D:
         self.rejected = 0
         #: the last motion per second in the sensor frame, ``(v m/s, w rad/s)`` (time-scaled prediction)
         self.velocity: Tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))
+        #: the velocity at the last frame's time, world frame, from two registered poses and the IMU
+        #: between them (None until a frame came with ``imu_motion``)
+        self.world_velocity: Optional[np.ndarray] = None
+        self._last_registered = False
 
-    def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None) -> np.ndarray:
+    def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None,
+                   imu_motion: Optional[ImuMotion] = None) -> np.ndarray:
         """The prior of the next pose: constant velocity, with the IMU's frame-to-frame rotation
         (sensor frame, previous -> current) in place of the last rotation when given.
 
@@ -116,7 +124,22 @@ class Odometry3D:
         next 0.3 s put the prior 1.4 m ahead, beyond the correspondence reach: in a corridor the frame
         then locked on there (issue 17, the 180 s demo's metres of ATE). Without it the motion is
         per frame, right for keyframe folders (frames spaced by motion, not by time: on the Avia
-        keyframes, whose gaps run from 0.1 to 13 s, the time-scaled prior gave ATE 2.3 m, not 0.15)."""
+        keyframes, whose gaps run from 0.1 to 13 s, the time-scaled prior gave ATE 2.3 m, not 0.15).
+
+        With ``imu_motion`` (``(R_rel, A, D)`` of :func:`algos.deskew3d.imu_motion` from the last
+        frame to ``stamp``) the IMU propagates the pose: rotation ``R_rel``, position ``v dt + D`` with
+        ``v`` the level velocity at the last frame (:attr:`world_velocity`, z 0: the prior holds the
+        height, the registration moves it): a walker stopping at a corner within a skipped stretch is
+        predicted where he stopped, not a metre on."""
+        if imu_motion is not None and stamp is not None and self.stamps:
+            R_rel, _A, D = imu_motion
+            dt = float(stamp) - self.stamps[-1]
+            v = (self.world_velocity if self.world_velocity is not None else self.pose[:3, :3] @ self.velocity[0]).copy()
+            v[2] = 0.0  # level, as D: the registrations' z noise (1 cm a frame) as a velocity is 0.1 m/s
+            out = self.pose.copy()
+            out[:3, :3] = self.pose[:3, :3] @ R_rel
+            out[:3, 3] = self.pose[:3, 3] + v * dt + D
+            return out
         d = self.delta.copy()
         if stamp is not None and self.stamps:
             dt = float(stamp) - self.stamps[-1]
@@ -127,13 +150,24 @@ class Odometry3D:
             d[:3, :3] = imu_rotation
         return self.pose @ d
 
-    def _update_velocity(self, stamp: float) -> None:
-        """The per-second body-frame velocity ``(v, w)`` of the last motion, kept from before when the
-        frames are closer than :data:`MIN_VELOCITY_SPAN`."""
-        if self.stamps:
-            span = float(stamp) - self.stamps[-1]
-            if span >= MIN_VELOCITY_SPAN:
-                self.velocity = (self.delta[:3, 3] / span, se3.so3_log(self.delta[:3, :3]) / span)
+    def _update_velocity(self, stamp: float, pose: np.ndarray, imu_motion: Optional[ImuMotion], registered: bool) -> None:
+        """The per-second body-frame velocity ``(v, w)`` of the last motion and the world velocity at
+        ``stamp`` (the IMU's, when given: ``v(t0) = (p1 - p0 - D) / dt``, ``v(t1) = v(t0) + A``), kept
+        from before (carried on by the IMU's ``A``) when the frames are closer than
+        :data:`MIN_VELOCITY_SPAN` or either pose is not a registration (``registered``: this one and the
+        last one both are)."""
+        if not self.stamps:
+            return
+        span = float(stamp) - self.stamps[-1]
+        moved = pose[:3, 3] - self.pose[:3, 3]
+        if span >= MIN_VELOCITY_SPAN:
+            self.velocity = (self.delta[:3, 3] / span, se3.so3_log(self.delta[:3, :3]) / span)
+        if span >= MIN_VELOCITY_SPAN and registered:
+            self.world_velocity = moved / span if imu_motion is None else (moved - imu_motion[2]) / span + imu_motion[1]
+        elif imu_motion is not None and self.world_velocity is not None:
+            # one of the two poses is a prediction (a rejected frame): its error over the span would
+            # be a velocity; the IMU carries the last one on instead
+            self.world_velocity = self.world_velocity + imu_motion[1]
 
     def preprocess(self, points: np.ndarray) -> tuple:
         """``(frame, source, frame_index)`` of a raw frame (see the module doc, steps 1-2);
@@ -156,11 +190,12 @@ class Odometry3D:
             self.p.keyframe_angle > 0 and turned >= self.p.keyframe_angle)
 
     def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None,
-                time_scaled: bool = False) -> Frame3D:
+                time_scaled: bool = False, imu_motion: Optional[ImuMotion] = None) -> Frame3D:
         """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it);
-        ``time_scaled``: the frames are samples of a continuous stream (see :meth:`prediction`)."""
+        ``time_scaled``: the frames are samples of a continuous stream; ``imu_motion``: the IMU's
+        motion since the last frame (see :meth:`prediction`)."""
         frame, source, fi = self.preprocess(points)
-        pred = self.prediction(imu_rotation, stamp if time_scaled else None)
+        pred = self.prediction(imu_rotation, stamp if time_scaled else None, imu_motion if time_scaled else None)
         sigma = self.threshold.sigma
         rejected = False
         if self.map.empty:
@@ -186,7 +221,8 @@ class Odometry3D:
                 pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
                 self.threshold.update(se3.inv(pred) @ pose)
         self.delta = se3.inv(self.pose) @ pose
-        self._update_velocity(stamp)
+        self._update_velocity(stamp, pose, imu_motion, not rejected and self._last_registered)
+        self._last_registered = not rejected
         self.pose = pose
         key = not rejected and self._is_keyframe(pose)
         fw = se3.transform(pose, frame) if key else np.zeros((0, 3))

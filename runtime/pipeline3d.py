@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from algos.grid import OccupancyGrid
-from algos.odometry3d import Frame3D, Odometry3D, Odometry3DParams
+from algos.odometry3d import Frame3D, ImuMotion, Odometry3D, Odometry3DParams
 from algos.voxelmap import VoxelCloud
 from drivers.formats.atomic import TRAJECTORY
 from drivers.formats.foxglove_schemas import SessionExtras
@@ -88,11 +88,13 @@ class Pipeline3D:
         self.run.counters.update(frames=0, keyframes=0, empty=0)
 
     def feed(self, points: np.ndarray, stamp: float, intensity: Optional[np.ndarray] = None,
-             imu_rotation: Optional[np.ndarray] = None, time_scaled: bool = False) -> Frame3D:
+             imu_rotation: Optional[np.ndarray] = None, time_scaled: bool = False,
+             imu_motion: Optional[ImuMotion] = None) -> Frame3D:
         """Process one frame (sensor-frame points); CPU time of the odometry step is recorded.
-        ``time_scaled``: a continuous stream's frame (:meth:`algos.odometry3d.Odometry3D.prediction`)."""
+        ``time_scaled``, ``imu_motion``: a continuous stream's frame and the IMU's motion since the
+        last (:meth:`algos.odometry3d.Odometry3D.prediction`)."""
         c0 = time.process_time()
-        f = self.run.odometry.process(points, stamp, imu_rotation, time_scaled)
+        f = self.run.odometry.process(points, stamp, imu_rotation, time_scaled, imu_motion)
         self.run.cpu_s.append(time.process_time() - c0)
         self.run.counters["frames"] += 1
         if f.keyframe and f.frame_world.shape[0]:

@@ -5,7 +5,9 @@ leaves (latest-wins skips), and the time-scaled constant-velocity prior that kee
 The 180 s live demo's ATE of 0.74-3.5 m came from those gaps: the prior repeated the last frame-to-frame
 motion whatever the time since, so after a 1.4 s gap the next frame (0.3 s later) was predicted 1.4 m
 ahead, beyond the correspondence reach, and in the first corridor it locked on there (a live run's
-skip pattern replayed offline: 4.45 m over 60 s before the fix, 0.034 m after; its whole 180 s 0.019 m).
+skip pattern replayed offline: 4.45 m over 60 s before the fix, 0.031 m after; its whole 180 s 0.019 m
+with the time-scaled prior). Longer gaps over a corner, and partial frames, need the IMU's propagation
+and the rejection of a frame that matches too little (the second test).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Sequence, Set
 import numpy as np
 
 from algos import se3
+from algos.deskew3d import imu_motion
 from algos.odometry3d import Odometry3D
 from runtime.pipeline3d import odometry_params
 from runtime.settings.lio import LioSettings
@@ -53,13 +56,40 @@ def _keep(cycle: Sequence[int], start: int, n: int = 1000) -> Set[int]:
 
 
 def test_irregular_skips_do_not_throw_the_walk_off() -> None:
-    # Measured (shared 2-core machine, deterministic): ATE 0.0138 m (max 0.032 m) over 41 frames;
+    # Measured (shared 2-core machine, deterministic): ATE 0.0135 m (max 0.032 m) over 41 frames;
     # with the per-frame prior 2.0 m (max 6.9 m) - the first leg of the walk, a corridor, with gaps
     # of 1.4, 0.3, 1.5, 0.1 and 0.5 s as a live run on a loaded host had them.
     keep = _keep([14, 3, 15, 1, 5], start=40)
     r = run_walk(demo_profile_config(), 13.0, lambda i, t: i in keep)
     assert r.runner.counters["deskew_imu"] == len(r.stamps) >= 35
     assert r.score["ate_rmse_m"] <= 0.05, r.score
+
+
+def test_lost_packets_and_skips_through_a_corner() -> None:
+    # The same gaps over the first corner (the walker stops, turns 3 rad/s, walks on) with 0.7 s of
+    # every 2 s of point packets lost (a twin behind its backlog bound, as on a loaded host): partial
+    # frames, some of one packet. Measured: ATE 0.071 m (max 0.30 m), 3 frames rejected; with the
+    # time-scaled constant velocity alone (no IMU propagation) 2.62 m (max 8.5 m); with the IMU's
+    # vertical channel propagated too 1.89 m (the height ran away once a registration after a
+    # partial frame set the velocity).
+    keep = _keep([14, 3, 15, 1, 5], start=40)
+    r = run_walk(demo_profile_config(), 16.0, lambda i, t: i in keep, lost=lambda t: t > 4.0 and t % 2.0 < 0.7)
+    assert r.runner.pipe is not None and r.runner.pipe.run.odometry.rejected >= 1
+    assert r.score["ate_rmse_m"] <= 0.15, r.score
+    assert float(np.abs(r.runner.pipe.run.odometry.pose[2, 3])) < 0.3  # height held
+
+
+def test_imu_motion_sees_a_stop_while_turning() -> None:
+    """A walker decelerating along world x at 0.8 m/s^2 while yawing at 1 rad/s: the velocity change
+    and the position change beyond v0 dt over 1.4 s, level (z left out)."""
+    t = np.arange(0.0, 2.0001, 0.005)
+    R = np.stack([se3.so3_exp(np.array([0.0, 0.0, ti])) for ti in t])
+    f = np.einsum("nji,j->ni", R, np.array([-0.8, 0.0, 9.81]))  # specific force in the sensor frame
+    gyro = np.tile([0.0, 0.0, 1.0], (t.size, 1))
+    R_rel, A, D = imu_motion(t, gyro, f, np.zeros(3), se3.so3_exp(np.array([0.0, 0.0, 0.3])), 0.3, 1.7)
+    assert np.allclose(se3.so3_log(R_rel), [0.0, 0.0, 1.4], atol=1e-9)
+    assert np.allclose(A, [-0.8 * 1.4, 0.0, 0.0], atol=1e-6)
+    assert np.allclose(D, [-0.4 * 1.4 ** 2, 0.0, 0.0], atol=1e-6)
 
 
 def test_a_partial_frame_is_rejected_and_a_short_span_keeps_the_velocity() -> None:

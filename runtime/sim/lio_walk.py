@@ -43,11 +43,14 @@ LATENCY = 3e-4
 CHUNK = 64
 
 
-def twin_stream(cfg: Any, duration: float, device: str = "mid360") -> Iterator[Union[ImuSample, PointCloud]]:
+def twin_stream(cfg: Any, duration: float, device: str = "mid360",
+                lost: Optional[Callable[[float], bool]] = None) -> Iterator[Union[ImuSample, PointCloud]]:
     """The decoded messages of the profile's Mid-360 twin over ``duration`` simulated seconds, in the
     order the live driver would publish them (IMU packets interleaved by time with the point packets).
     ``cfg``: a parsed config with ``[devices.<device>]`` a ``livox-emulator`` and ``[sim]``; simulated
-    time is the host time (the scenario starts at 0, speed 1)."""
+    time is the host time (the scenario starts at 0, speed 1). ``lost(t)``: the point packet sent at
+    ``t`` never arrives (a twin behind its backlog bound, or a socket buffer overrun, on a loaded
+    host: the frames around it come out partial)."""
     sc = scenario(cfg)
     dev = cfg.devices[device]
     src = PacketSource(emulator_options(dev), sc.world, sc)
@@ -65,7 +68,8 @@ def twin_stream(cfg: Any, duration: float, device: str = "mid360") -> Iterator[U
             while t_imu <= t_sent:
                 yield from _data(dec.feed(src.imu_packet(t_imu), t_imu + LATENCY))
                 t_imu += imu_period
-            yield from _data(dec.feed(pkt, t_sent + LATENCY))
+            if lost is None or not lost(t_sent):
+                yield from _data(dec.feed(pkt, t_sent + LATENCY))
         n += k
     yield from _data(dec.flush())
 
@@ -93,16 +97,17 @@ class WalkResult:
 
 
 def run_walk(cfg: Any, duration: float, keep: Optional[Callable[[int, float], bool]] = None,
-             lio: Optional[Any] = None) -> WalkResult:
+             lio: Optional[Any] = None, lost: Optional[Callable[[float], bool]] = None) -> WalkResult:
     """Register the twin's clouds over ``duration`` s with ``lio`` (default ``cfg.lio``); ``keep(i,
     t_ref)`` (cloud index, its last point's time) says which clouds are registered (default all: a
-    host that keeps up). Returns the trajectory and its planar ATE against the ground truth."""
+    host that keeps up); ``lost`` as for :func:`twin_stream`. Returns the trajectory and its planar
+    ATE against the ground truth."""
     runner = LioRunner(lio if lio is not None else cfg.lio, cfg.mapping)
     sc = scenario(cfg)
     stamps: List[float] = []
     poses: List[List[float]] = []
     clouds = 0
-    for m in twin_stream(cfg, duration):
+    for m in twin_stream(cfg, duration, lost=lost):
         if isinstance(m, ImuSample):
             runner.add_imu(m)
             continue

@@ -43,8 +43,7 @@ from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from algos import se3
-from algos.deskew3d import deskew, gravity_start, gyro_orientations, motion_rates
+from algos.deskew3d import deskew, gravity_start, imu_motion, motion_rates
 from algos.odometry3d import Frame3D
 from drivers.formats import atomic
 from drivers.formats.poses3d import rotations_to_quat
@@ -92,11 +91,12 @@ class LioRunner:
             self.bias = g.mean(axis=0)
             self.pipe = Pipeline3D(self.lio, self.mapping, initial=gravity_start(a))
 
-    def _imu_window(self, t0: float, t1: float) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    def _imu_window(self, t0: float, t1: float) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """``(times, gyro, accel)`` of the samples covering ``[t0, t1]``, or None."""
         rows = [s for s in self.imu if t0 - 0.01 <= s[0] <= t1 + 0.01]
         if len(rows) < 2 or rows[0][0] > t0 or rows[-1][0] < t1 - 0.01:
             return None
-        return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows])
+        return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows]), np.stack([r[2] for r in rows])
 
     def process(self, cloud: PointCloud) -> Optional[Frame3D]:
         """Deskew and register one frame (worker thread); None while waiting for the still start."""
@@ -114,20 +114,22 @@ class LioRunner:
         dt_prev = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
         v, w = motion_rates(odo.delta, dt_prev)
         win = self._imu_window(float(ts.min()) if ts.size else t_ref, t_ref) if self.lio.use_imu else None
-        imu_rot = None
+        motion = None
         if self.lio.deskew and win is not None:
             xyz = deskew(xyz, ts, t_ref, v, imu=(win[0], win[1], self.bias))
             self.counters["deskew_imu"] += 1
         elif self.lio.deskew:
             xyz = deskew(xyz, ts, t_ref, v, rotation_rate=w)
             self.counters["deskew_cv"] += 1
-        if self.prev_ref is not None and self.lio.use_imu:
+        if self.prev_ref is not None and self.lio.use_imu and t_ref > self.prev_ref:
             span = self._imu_window(self.prev_ref, t_ref)
-            if span is not None:
-                R = gyro_orientations(span[0], span[1], self.bias)
-                imu_rot = _between(span[0], R, self.prev_ref, t_ref)
-        # a continuous stream with latest-wins gaps: the constant velocity is per second
-        f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), imu_rot, time_scaled=True)
+            if span is not None:  # the IMU propagates the pose over the gap (rotation and position)
+                motion = imu_motion(span[0], span[1], span[2], self.bias, odo.pose[:3, :3], self.prev_ref,
+                                    t_ref)
+        # a continuous stream with latest-wins gaps: the prior is per second (constant velocity without
+        # the IMU)
+        f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), time_scaled=True,
+                           imu_motion=motion)
         self.prev_ref = t_ref
         self.counters["frames"] += 1
         self.last_cpu_ms = (time.process_time() - c0) * 1000.0
@@ -181,16 +183,6 @@ class LioRunner:
             out["rejected"] = self.pipe.run.odometry.rejected  # too few matches: the prediction was kept
             out["cloud_points"] = len(self.pipe.run.cloud)
         return out
-
-
-def _between(t: np.ndarray, R: np.ndarray, ta: float, tb: float) -> np.ndarray:
-    """The rotation from the orientation at ``ta`` to that at ``tb`` (sample orientations ``R`` at
-    ``t``, nearest samples: the 5 ms sample spacing is below what the registration resolves)."""
-    ia = int(np.argmin(np.abs(t - ta)))
-    ib = int(np.argmin(np.abs(t - tb)))
-    T = np.eye(4)
-    T[:3, :3] = R[ia].T @ R[ib]
-    return se3.orthonormalize(T)[:3, :3]
 
 
 #: The runner of a ``worker = "process"`` child (one per child process, made by its initializer).
