@@ -193,7 +193,7 @@ PAIRS = [
         lio_odometry_params,
         settings_only={**{k: "runtime.pipeline3d outputs (cloud.pcd, the height-band grid)" for k in (
             "cloud_voxel", "cloud_max_points", "grid_z_min", "grid_z_max")},
-            **{k: "the live task (runtime/tasks/lio.py)" for k in ("enabled", "use_imu", "deskew", "still_samples", "worker")}},
+            **{k: "the live task (runtime/tasks/lio.py)" for k in ("enabled", "use_imu", "deskew", "still_samples", "worker", "worker_nice")}},
     ),
 ]
 

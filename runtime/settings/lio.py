@@ -26,6 +26,9 @@ class LioSettings(Section, frozen=True, kw_only=True):
         Literal["thread", "process"],
         doc("live: register on a worker thread, or in a child process (no interpreter lock shared with the "
             "loop and the safety chain)")] = "thread"
+    worker_nice: Annotated[
+        int, doc("worker = \"process\": the child's nice increment, so the loop (and the safety chain) gets a "
+                 "shared CPU first; a thread cannot be niced usefully (it holds the interpreter lock)", ge=0, le=19)] = 0
     voxel_size: Annotated[float, doc("map voxel edge (the KISS-ICP voxel size)", "m", gt=0.01, le=10)] = 1.0
     frame_voxel_ratio: Annotated[
         float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5

@@ -37,6 +37,7 @@ import asyncio
 import collections
 import logging
 import multiprocessing
+import os
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
@@ -191,6 +192,10 @@ _CHILD: Optional[LioRunner] = None
 
 def _child_init(lio: Any, mapping: Any) -> None:
     global _CHILD
+    if lio.worker_nice:
+        # the child only: a lower priority for work that shares no lock with the loop lets the
+        # scheduler run the loop first on a busy CPU (a niced thread held the lock while preempted)
+        os.nice(int(lio.worker_nice))
     _CHILD = LioRunner(lio, mapping)
 
 
