@@ -50,15 +50,18 @@ def test_scout_record_of_the_mid360_twin_replays_through_lio(tmp_path: Path) -> 
     assert s["recording"]["complete"], s["recording"]
     lio = s["lio"]
     # 6 s at 10 Hz, less the twin's start-up, the first second (the still start) and the frames still
-    # open at the end (27 of a 5 s recording seen); deskewed with the IMU, one frame allowed the last
-    # motion's rate instead (a 5 s recording had one whose IMU window the file did not cover)
-    assert lio["frames"] >= 20 and lio["skipped"] == 0 and lio["deskew_imu"] >= lio["frames"] - 1, lio
+    # open at the end (27 of a 5 s recording seen); deskewed with the IMU, a few with the last motion's
+    # rate instead: on a loaded host the live loop can read a frame's closing point packet before the
+    # IMU packets of its last 10 ms (two sockets), and the recording keeps that order (1 of 27 and 3
+    # of 37 frames seen)
+    assert lio["frames"] >= 20 and lio["skipped"] == 0 and lio["deskew_imu"] >= 0.75 * lio["frames"], lio
     folder = Path(lio["session"])
     assert {"cloud.pcd", "trajectory.tum", "map.pgm", "map.yaml", "session.json"} <= {f.name for f in folder.iterdir()}
     st, P = read_tum3d(folder / "trajectory.tum")
     assert len(st) == lio["frames"] and np.all(np.diff(st) > 0)
-    # At rest for the first 3 s, then the walk sets off along its first leg (0.8 m/s^2 up to 1.2 m/s):
-    # the odometry moves forward by about what the walk did by the recording's end, and stays level.
-    moved = float(np.linalg.norm(P[-1, :2, 3] - P[0, :2, 3]))
-    assert 0.2 < moved < 3.0, moved
+    # At rest for the first 3 s, then the walk sets off straight ahead along its first leg (0.8 m/s^2
+    # up to 1.2 m/s; how far it got by the end depends on how long the start-up took: 0.19 m to 1 m
+    # seen on the loaded machine): the odometry moves forward (its x), not sideways, and stays level.
+    fwd, side = (P[-1, :2, 3] - P[0, :2, 3]) @ P[0, :2, :2]
+    assert 0.05 < fwd < 3.0 and abs(side) < 0.1 + 0.1 * fwd, (fwd, side)
     assert float(np.abs(P[:, 2, 3]).max()) < 0.1
