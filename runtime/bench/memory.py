@@ -13,8 +13,9 @@ The service's RSS is sampled from /proc every ``--interval`` s; reported: the pe
 catches peaks between samples), the RSS at the end, and the slope of the RSS over the second half of
 the run (MB per 10 minutes; the first half contains the start-up and the map's first growth).
 Budgets (BRIEF §4): <= 150 MB for the handheld profile, <= 300 MB with the Mid-360. ``--profile lio``
-runs ``config/handheld-3d.toml`` instead (the Mid-360 twin alone, the 3D odometry task on it; its session
-is saved at shutdown, so no mapping session is started), budget 300 MB.
+runs ``config/handheld-3d.toml`` instead (the Mid-360 twin alone, the 3D odometry task on it, its worker a
+thread so that one process holds it all; its session is saved at shutdown, so no mapping session is
+started), budget 300 MB.
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ def service_config(tmp: Path, ep: Dict[str, Any], profile_file: str = "config/ha
         base.update(table)
         devices[name] = base
     data["devices"] = devices
+    if "lio" in data:  # one process holds the task's map and cloud, so its RSS is the whole figure
+        data["lio"] = dict(data["lio"], worker="thread")
     data["profile"] = "bench-" + str(data.get("profile", "handheld")) + ("+mid360" if "mid360" in devices else "")
     data.setdefault("control", {})["socket"] = str(tmp / "ctl.sock")
     data.setdefault("mapping", {})["maps_dir"] = str(tmp / "maps")
