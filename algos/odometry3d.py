@@ -16,7 +16,9 @@ Per frame (points in the sensor frame, one stamp):
    ``source`` = ``frame`` downsampled again at ``voxel_size * source_voxel_ratio`` (what is
    registered): KISS-ICP's two voxel sizes, 0.5 and 1.5;
 3. prediction = last pose composed with the last frame-to-frame motion (constant velocity), its
-   rotation replaced by the IMU's when the caller gives one;
+   rotation replaced by the IMU's when the caller gives one; for a continuous stream
+   (``time_scaled``) the velocity is per second, or the IMU's motion over the gap propagates the pose
+   (:meth:`Odometry3D.prediction`);
 4. :func:`algos.register3d.register` against the map with the adaptive threshold; a registration that
    matched fewer than ``min_inliers`` points is rejected (the prediction stands, the map skips it);
 5. on a keyframe (moved ``keyframe_distance`` m or turned ``keyframe_angle`` rad since the last

@@ -12,9 +12,10 @@ shares the interpreter lock with the loop, or a child process, which does not):
 2. every point is moved to the frame's last point time with the IMU rotation (bias removed) and the
    last motion's translation (:func:`algos.deskew3d.deskew`); without IMU samples covering the frame,
    the last motion's rotation rate is used instead;
-3. the frame-to-frame rotation integrated from the gyro replaces the constant-velocity rotation in
-   the prior; :class:`runtime.pipeline3d.Pipeline3D` registers the frame and grows the cloud and the
-   height-band grid.
+3. the IMU propagates the prior from the last processed frame (:func:`algos.deskew3d.imu_motion`: the
+   gyro's rotation, the level specific force integrated twice; frames skipped latest-wins leave gaps
+   of seconds on a loaded host); :class:`runtime.pipeline3d.Pipeline3D` registers the frame and grows
+   the cloud and the height-band grid.
 
 After each processed frame the pose is published on ``odom.lio`` (:data:`TOPIC`): an
 :class:`runtime.messages.Odometry` with the 6x6 covariance, the last motion's body-frame velocity and
