@@ -16,8 +16,11 @@ Per frame (points in the sensor frame, one stamp):
    ``source`` = ``frame`` downsampled again at ``voxel_size * source_voxel_ratio`` (what is
    registered): KISS-ICP's two voxel sizes, 0.5 and 1.5;
 3. prediction = last pose composed with the last frame-to-frame motion (constant velocity), its
-   rotation replaced by the IMU's when the caller gives one;
-4. :func:`algos.register3d.register` against the map with the adaptive threshold;
+   rotation replaced by the IMU's when the caller gives one; for a continuous stream
+   (``time_scaled``) the velocity is per second, or the IMU's motion over the gap propagates the pose
+   (:meth:`Odometry3D.prediction`);
+4. :func:`algos.register3d.register` against the map with the adaptive threshold; a registration that
+   matched fewer than ``min_inliers`` points is rejected (the prediction stands, the map skips it);
 5. on a keyframe (moved ``keyframe_distance`` m or turned ``keyframe_angle`` rad since the last
    one; 0 and 0 make every frame one) ``frame`` is added to the :class:`algos.voxelmap.VoxelMap`
    (``voxel_size``, ``max_points_per_voxel``, radius ``map_distance``).
@@ -26,13 +29,21 @@ Per frame (points in the sensor frame, one stamp):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 
 from algos import se3
 from algos.register3d import AdaptiveThreshold, RegisterParams, ThresholdParams, register
 from algos.voxelmap import VoxelMap, voxel_downsample
+
+#: Shortest time between two frames that a velocity is taken from (s): a partial frame closed early
+#: (a loaded host, lost packets) can end a few ms after the previous one, and the registration noise
+#: over that span, as a velocity, would throw the next time-scaled prediction metres off.
+MIN_VELOCITY_SPAN = 0.02
+
+#: ``(R_rel (3, 3), A (3,), D (3,))``: the IMU's motion between two frames (:func:`algos.deskew3d.imu_motion`)
+ImuMotion = Tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,7 @@ class Odometry3DParams:
     prior_translation: float
     keyframe_distance: float
     keyframe_angle: float
+    min_inliers: int
 
 
 @dataclass(frozen=True)
@@ -94,14 +106,70 @@ class Odometry3D:
         self.poses: List[np.ndarray] = []
         self.frames = 0
         self.keyframes = 0
+        #: frames whose registration matched fewer than ``min_inliers`` points (the prediction was kept)
+        self.rejected = 0
+        #: the last motion per second in the sensor frame, ``(v m/s, w rad/s)`` (time-scaled prediction)
+        self.velocity: Tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))
+        #: the velocity at the last frame's time, world frame, from two registered poses and the IMU
+        #: between them (None until a frame came with ``imu_motion``)
+        self.world_velocity: Optional[np.ndarray] = None
+        self._last_registered = False
 
-    def prediction(self, imu_rotation: Optional[np.ndarray] = None) -> np.ndarray:
+    def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None,
+                   imu_motion: Optional[ImuMotion] = None) -> np.ndarray:
         """The prior of the next pose: constant velocity, with the IMU's frame-to-frame rotation
-        (sensor frame, previous -> current) in place of the last rotation when given."""
+        (sensor frame, previous -> current) in place of the last rotation when given.
+
+        With ``stamp`` (the next frame's) the velocity is per second (:attr:`velocity`) and carried over
+        the time since the last frame: a live stream whose frames are skipped latest-wins has irregular
+        gaps (0.1 s, then 1.4 s, then 0.3 s on a loaded host), and repeating a 1.4 s motion over the
+        next 0.3 s put the prior 1.4 m ahead, beyond the correspondence reach: in a corridor the frame
+        then locked on there (issue 17, the 180 s demo's metres of ATE). Without it the motion is
+        per frame, right for keyframe folders (frames spaced by motion, not by time: on the Avia
+        keyframes, whose gaps run from 0.1 to 13 s, the time-scaled prior gave ATE 2.3 m, not 0.15).
+
+        With ``imu_motion`` (``(R_rel, A, D)`` of :func:`algos.deskew3d.imu_motion` from the last
+        frame to ``stamp``) the IMU propagates the pose: rotation ``R_rel``, position ``v dt + D`` with
+        ``v`` the level velocity at the last frame (:attr:`world_velocity`, z 0: the prior holds the
+        height, the registration moves it): a walker stopping at a corner within a skipped stretch is
+        predicted where he stopped, not a metre on."""
+        if imu_motion is not None and stamp is not None and self.stamps:
+            R_rel, _A, D = imu_motion
+            dt = float(stamp) - self.stamps[-1]
+            v = (self.world_velocity if self.world_velocity is not None else self.pose[:3, :3] @ self.velocity[0]).copy()
+            v[2] = 0.0  # level, as D: the registrations' z noise (1 cm a frame) as a velocity is 0.1 m/s
+            out = self.pose.copy()
+            out[:3, :3] = self.pose[:3, :3] @ R_rel
+            out[:3, 3] = self.pose[:3, 3] + v * dt + D
+            return out
         d = self.delta.copy()
+        if stamp is not None and self.stamps:
+            dt = float(stamp) - self.stamps[-1]
+            v, w = self.velocity
+            d[:3, :3] = se3.so3_exp(w * dt)
+            d[:3, 3] = v * dt
         if imu_rotation is not None:
             d[:3, :3] = imu_rotation
         return self.pose @ d
+
+    def _update_velocity(self, stamp: float, pose: np.ndarray, imu_motion: Optional[ImuMotion], registered: bool) -> None:
+        """The per-second body-frame velocity ``(v, w)`` of the last motion and the world velocity at
+        ``stamp`` (the IMU's, when given: ``v(t0) = (p1 - p0 - D) / dt``, ``v(t1) = v(t0) + A``), kept
+        from before (carried on by the IMU's ``A``) when the frames are closer than
+        :data:`MIN_VELOCITY_SPAN` or either pose is not a registration (``registered``: this one and the
+        last one both are)."""
+        if not self.stamps:
+            return
+        span = float(stamp) - self.stamps[-1]
+        moved = pose[:3, 3] - self.pose[:3, 3]
+        if span >= MIN_VELOCITY_SPAN:
+            self.velocity = (self.delta[:3, 3] / span, se3.so3_log(self.delta[:3, :3]) / span)
+        if span >= MIN_VELOCITY_SPAN and registered:
+            self.world_velocity = moved / span if imu_motion is None else (moved - imu_motion[2]) / span + imu_motion[1]
+        elif imu_motion is not None and self.world_velocity is not None:
+            # one of the two poses is a prediction (a rejected frame): its error over the span would
+            # be a velocity; the IMU carries the last one on instead
+            self.world_velocity = self.world_velocity + imu_motion[1]
 
     def preprocess(self, points: np.ndarray) -> tuple:
         """``(frame, source, frame_index)`` of a raw frame (see the module doc, steps 1-2);
@@ -123,13 +191,17 @@ class Odometry3D:
         return (self.p.keyframe_distance > 0 and moved >= self.p.keyframe_distance) or (
             self.p.keyframe_angle > 0 and turned >= self.p.keyframe_angle)
 
-    def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None) -> Frame3D:
-        """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it)."""
+    def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None,
+                time_scaled: bool = False, imu_motion: Optional[ImuMotion] = None) -> Frame3D:
+        """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it);
+        ``time_scaled``: the frames are samples of a continuous stream; ``imu_motion``: the IMU's
+        motion since the last frame (see :meth:`prediction`)."""
         frame, source, fi = self.preprocess(points)
-        pred = self.prediction(imu_rotation)
+        pred = self.prediction(imu_rotation, stamp if time_scaled else None, imu_motion if time_scaled else None)
         sigma = self.threshold.sigma
-        if self.map.empty or source.shape[0] < 6:
-            pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf) if not self.map.empty else np.zeros((6, 6)), 0, 0, 0.0
+        rejected = False
+        if self.map.empty:
+            pose, cov, its, n_in, rms = pred, np.zeros((6, 6)), 0, 0, 0.0
         else:
             reach = min(3.0 * sigma, self.p.voxel_size * self.p.neighbour_reach)
             normals = None
@@ -137,12 +209,24 @@ class Odometry3D:
                 self.map.estimate_normals(self.p.normal_neighbours, self.p.planarity)
                 normals = self.map.normals
             r = register(source, self.map.tree(), self.map.points, pred, reach, sigma * self.p.kernel_ratio, self._reg,
-                         normals)
-            pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
-            self.threshold.update(se3.inv(pred) @ pose)
+                         normals) if source.shape[0] >= 6 else None
+            rejected = r is None or r.inliers < self.p.min_inliers
+            if rejected:
+                # Too little matched to trust (a partial frame closed early on a loaded host: 2,688 of
+                # ~20,000 points, 12 matches, registered 0.45 m off and, added to the map, pulled the
+                # next frames 1.8 m): the prediction stands, the map does not take the frame.
+                pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf), (r.iterations if r else 0), \
+                    (r.inliers if r else 0), (r.rms if r else 0.0)
+                self.rejected += 1
+            else:
+                assert r is not None
+                pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
+                self.threshold.update(se3.inv(pred) @ pose)
         self.delta = se3.inv(self.pose) @ pose
+        self._update_velocity(stamp, pose, imu_motion, not rejected and self._last_registered)
+        self._last_registered = not rejected
         self.pose = pose
-        key = self._is_keyframe(pose)
+        key = not rejected and self._is_keyframe(pose)
         fw = se3.transform(pose, frame) if key else np.zeros((0, 3))
         if key:
             self.map.update(fw, pose[:3, 3])

@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from algos.grid import OccupancyGrid
-from algos.odometry3d import Frame3D, Odometry3D, Odometry3DParams
+from algos.odometry3d import Frame3D, ImuMotion, Odometry3D, Odometry3DParams
 from algos.voxelmap import VoxelCloud
 from drivers.formats.atomic import TRAJECTORY
 from drivers.formats.foxglove_schemas import SessionExtras
@@ -88,10 +88,13 @@ class Pipeline3D:
         self.run.counters.update(frames=0, keyframes=0, empty=0)
 
     def feed(self, points: np.ndarray, stamp: float, intensity: Optional[np.ndarray] = None,
-             imu_rotation: Optional[np.ndarray] = None) -> Frame3D:
-        """Process one frame (sensor-frame points); CPU time of the odometry step is recorded."""
+             imu_rotation: Optional[np.ndarray] = None, time_scaled: bool = False,
+             imu_motion: Optional[ImuMotion] = None) -> Frame3D:
+        """Process one frame (sensor-frame points); CPU time of the odometry step is recorded.
+        ``time_scaled``, ``imu_motion``: a continuous stream's frame and the IMU's motion since the
+        last (:meth:`algos.odometry3d.Odometry3D.prediction`)."""
         c0 = time.process_time()
-        f = self.run.odometry.process(points, stamp, imu_rotation)
+        f = self.run.odometry.process(points, stamp, imu_rotation, time_scaled, imu_motion)
         self.run.cpu_s.append(time.process_time() - c0)
         self.run.counters["frames"] += 1
         if f.keyframe and f.frame_world.shape[0]:
@@ -115,6 +118,7 @@ class Pipeline3D:
         extra = {CLOUD_PCD: encode_pcd(c.points, c.intensity), TRAJECTORY: encode_tum3d(st, P)}
         info = dict(meta or {})
         info["lio"] = {"frames": self.run.counters["frames"], "keyframes": self.run.counters["keyframes"],
+                       "rejected": self.run.odometry.rejected,
                        "cloud_points": len(c), "cloud_voxel_m": c.voxel, "cpu_ms_median": self.cpu_median_ms()}
         m = self.mapping  # session.mcap as in 2D ([mapping] mcap), with the voxel map as /cloud
         return save_session(folder, self.run.grid, planar, info, occupied_thresh=occupied_thresh,

@@ -26,6 +26,9 @@ class LioSettings(Section, frozen=True, kw_only=True):
         Literal["thread", "process"],
         doc("live: register on a worker thread, or in a child process (no interpreter lock shared with the "
             "loop and the safety chain)")] = "thread"
+    worker_nice: Annotated[
+        int, doc("worker = \"process\": the child's nice increment, so the loop (and the safety chain) gets a "
+                 "shared CPU first; a thread cannot be niced usefully (it holds the interpreter lock)", ge=0, le=19)] = 0
     voxel_size: Annotated[float, doc("map voxel edge (the KISS-ICP voxel size)", "m", gt=0.01, le=10)] = 1.0
     frame_voxel_ratio: Annotated[
         float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5
@@ -56,6 +59,10 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("the map takes a frame after this much motion since the last (0 and angle 0: every frame)", "m",
                    ge=0)] = 0.0
     keyframe_angle: Annotated[float, doc("... or this much rotation", "rad", ge=0)] = 0.0
+    min_inliers: Annotated[
+        int, doc("a registration matching fewer points is rejected: the prediction is kept and the map does not "
+                 "take the frame (a partial frame; fewest seen on full frames: 140 Avia, 243 Mid-360 twin)",
+                 ge=0)] = 50
     # -- outputs -----------------------------------------------------------------------------------
     cloud_voxel: Annotated[float, doc("cloud.pcd keeps one point per voxel of this size", "m", gt=0.01)] = 0.2
     cloud_max_points: Annotated[
