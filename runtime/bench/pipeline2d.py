@@ -40,11 +40,11 @@ import math
 import time
 import types
 from pathlib import Path
-from typing import Any, Dict, List, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from runtime.bench.yardstick import in_units
+from runtime.bench.yardstick import in_units, measure
 from runtime.bench._common import check, machine, source_file, verdict
 from runtime.commands.common import nonneg_int, positive_float, positive_int
 
@@ -238,13 +238,18 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     gen_s = time.perf_counter() - t0
     passes = []
     last: Any = None
+    beside = _yardstick_beside(getattr(args, "yardstick", None))
+    units: List[float] = []
     for _ in range(max(1, int(getattr(args, "repeat", 1)))):
+        unit_ms = beside() if beside is not None else None
         h = Handheld2D(cfg)
         c0, w0 = time.process_time(), time.perf_counter()
         for recv, kind, data in stream:
             h.feed(recv, kind, data)
         h.finish()
         passes.append((time.process_time() - c0, time.perf_counter() - w0, h))
+        if unit_ms:
+            units.append(passes[-1][0] / max(h.pipe.counters["scans"], 1) * 1e3 / unit_ms)
     passes.sort(key=lambda p: p[0])
     cpu, wall, last = passes[len(passes) // 2]
     pipe = last.pipe
@@ -281,6 +286,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "accuracy_vs_walk": _accuracy(last, sc),
         "generate_s (not timed)": round(gen_s, 2),
         "passes": [{"cpu_s": round(c, 3), "wall_s": round(w, 3)} for c, w, _ in passes],
+        **({"units_per_pass_interleaved": [round(u, 2) for u in units],
+            "units_interleaved": round(float(np.median(units)), 2)} if units else {}),
         "machine": machine(),
     }
 
@@ -320,6 +327,9 @@ def stage_rows(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
     rows = stage_budget(fig)
     total = sum(v for _, v in rows) or 1.0
     ys = fig.get("yardstick")
+    if fig.get("units_interleaved") and fig.get("cpu_ms_per_scan_total"):
+        # the unit the interleaved ratio implies, so the stages add up to the budgeted figure
+        ys = {"unit_ms": float(fig["cpu_ms_per_scan_total"]) / float(fig["units_interleaved"])}
     out = []
     for name, ms in rows:
         u = in_units(ms, ys)
@@ -335,8 +345,26 @@ def stage_rows(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
 UNITS_BUDGET = 18.0
 
 
+def _yardstick_beside(ys: Optional[Dict[str, Any]]) -> Optional[Callable[[], float]]:
+    """A function measuring one CSM-aces unit now (one pass of the harness over aces), when ``scout
+    bench`` found the harness.
+
+    Why each timed pass gets its own: this VM's speed moved by 1.5x within minutes at a load under 1
+    (the same code measured 3.9 and 6.0 ms per scan in consecutive runs, and the yardstick taken once
+    before them could not follow), so the ratio is taken pass by pass, each beside a yardstick
+    measured right before it, and the budget judges the median ratio."""
+    if not ys or not ys.get("harness") or not ys.get("log"):
+        return None
+    harness, log = Path(ys["harness"]), Path(ys["log"])
+    return lambda: float(measure(harness, log, repeat=1)["cpu_ms_per_match"])
+
+
 def _units_row(fig: Dict[str, Any]) -> Dict[str, Any]:
-    """The per-scan CPU in yardstick units: budgeted when ``scout bench`` measured the yardstick."""
+    """The per-scan CPU in yardstick units: budgeted when ``scout bench`` measured the yardstick (the
+    median of the per-pass ratios when each pass had its own, see :func:`_yardstick_beside`)."""
+    if fig.get("units_interleaved") is not None:
+        return check("CPU per scan, CSM-aces units (each pass beside its own yardstick; median)",
+                     fig["units_interleaved"], "u", limit=UNITS_BUDGET)
     ys = fig.get("yardstick")
     units = in_units(fig.get("cpu_ms_per_scan_total"), ys)
     if units is None:
