@@ -181,16 +181,26 @@ class LoopCloser:
             self.optimize(prm.graph.max_iterations, prm.optimize_max_seconds)
 
     # -- loops -------------------------------------------------------------------------------------
-    def candidates(self, j: int) -> List[int]:
-        """Older nodes near node ``j`` by the graph (see the module doc), nearest first."""
+    def _older_nodes(self, j: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The nodes at least ``loop_min_travel`` older than node ``j``: their indices, their
+        distance from it by the graph, and the search radius for each (``loop_radius`` grown with the
+        travel since, before any cap: the local and the wide search cap it differently)."""
         prm = self.params
         travel = np.array([n.travel for n in self.nodes[:j]])
         old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
         if old.size == 0:
-            return []
+            return old, np.zeros(0), np.zeros(0)
         X = self.graph.pose_array()
         d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
-        r = np.minimum(prm.loop_radius + prm.loop_radius_per_m * (self.nodes[j].travel - travel[old]), prm.loop_max_radius)
+        return old, d, prm.loop_radius + prm.loop_radius_per_m * (self.nodes[j].travel - travel[old])
+
+    def candidates(self, j: int) -> List[int]:
+        """Older nodes near node ``j`` by the graph (see the module doc), nearest first."""
+        prm = self.params
+        old, d, grow = self._older_nodes(j)
+        if old.size == 0:
+            return []
+        r = np.minimum(grow, prm.loop_max_radius)
         near = old[d < r]
         near = near[np.argsort(d[d < r], kind="stable")]
         out: List[int] = []
@@ -309,13 +319,10 @@ class LoopCloser:
         heading by much less), taken in turns along the trajectory (a cursor that moves on with
         each search: by the graph, the nearest is no likelier than any other to be the place)."""
         prm = self.params
-        travel = np.array([n.travel for n in self.nodes[:j]])
-        old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
+        old, d, grow = self._older_nodes(j)
         if old.size == 0:
             return []
         X = self.graph.pose_array()
-        d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
-        grow = prm.loop_radius + prm.loop_radius_per_m * (self.nodes[j].travel - travel[old])
         near = old[(d >= np.minimum(grow, prm.loop_max_radius)) & (d < np.minimum(grow, prm.loop_global_max_radius))]
         near = near[near % max(1, 2 * prm.loop_submap_nodes + 1) == 0]  # one per submap width
         if near.size == 0:
