@@ -160,18 +160,7 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
         m = proc_memory(proc.pid)
         out["peak_mb"] = round(m.get("peak_mb", math.nan), 1)
         out["rss_end_mb"] = round(m.get("rss_mb", math.nan), 1)
-        out["status_at_end"] = {
-            "rss_mb": st.get("rss_mb"),
-            "peak_rss_mb": st.get("peak_rss_mb"),
-            "loop_stall_ms": st.get("loop_stall_ms"),
-            "devices": {n: {"state": d.get("state"), "rate_hz": d.get("rate_hz")} for n, d in (st.get("devices") or {}).items()},
-            "mapping": {k: (st.get("mapping") or {}).get(k) for k in ("state", "scans", "counters", "grid")},
-            # messages a full mailbox dropped, per topic -> subscriber (issue 15: no scan dropped
-            # because matching fell behind: ``scan -> odometry`` must stay 0)
-            "bus_dropped": {f"{t}->{n}": sub.get("dropped") for t, b in (st.get("bus") or {}).items()
-                            for n, sub in (b.get("subscribers") or {}).items() if sub.get("dropped")},
-            "lio": st.get("lio"),
-        }
+        out["status_at_end"] = _status_summary(st)
     finally:
         if proc.returncode is None:
             proc.terminate()
@@ -218,6 +207,23 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                           **({} if p == "lio" else {"scans_dropped": _scans_dropped(out[p])})} for p in profiles}
     out["machine"] = machine()
     return out
+
+
+def _status_summary(st: Dict[str, Any]) -> Dict[str, Any]:
+    """What the run's last ``status`` says that the figures need (memory, loop, devices, mapping,
+    mailbox drops, the 3D task)."""
+    return {
+        "rss_mb": st.get("rss_mb"),
+        "peak_rss_mb": st.get("peak_rss_mb"),
+        "loop_stall_ms": st.get("loop_stall_ms"),
+        "devices": {n: {"state": d.get("state"), "rate_hz": d.get("rate_hz")} for n, d in (st.get("devices") or {}).items()},
+        "mapping": {k: (st.get("mapping") or {}).get(k) for k in ("state", "scans", "counters", "grid")},
+        # messages a full mailbox dropped, per topic -> subscriber (issue 15: no scan dropped
+        # because matching fell behind: ``scan -> odometry`` must stay 0)
+        "bus_dropped": {f"{t}->{n}": sub.get("dropped") for t, b in (st.get("bus") or {}).items()
+                        for n, sub in (b.get("subscribers") or {}).items() if sub.get("dropped")},
+        "lio": st.get("lio"),
+    }
 
 
 def _scans_dropped(prof: Dict[str, Any]) -> Optional[int]:
