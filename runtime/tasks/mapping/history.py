@@ -15,10 +15,13 @@ from typing import Any, Callable, Deque, List, Optional
 
 #: Scans kept for session.mcap (a 360-beam scan is about 4 KB of JSON; 500 of them about 2 MB).
 SCAN_HISTORY = 500
-#: Obstacle states / drive commands kept for session.mcap (the latest; at 10 Hz about 10 minutes).
-RECENT_LOG = 6000
-#: Their rate bound (s between two kept messages with the same key): 10 Hz.
-RECENT_PERIOD = 0.1
+#: Obstacle states / drive commands kept for session.mcap (the latest; at the rate bound below, the
+#: last 5 minutes, plus every level or action change in them). Was 6,000 at 10 Hz: an obstacle state
+#: with its clusters is a few kB, and the full log held ~25 MB of a handheld's 150 MB budget after
+#: 10 minutes, still growing (`scout bench memory`, issue 15).
+RECENT_LOG = 1500
+#: Their rate bound (s between two kept messages with the same key): 5 Hz.
+RECENT_PERIOD = 0.2
 
 
 class ScanHistory:
