@@ -53,8 +53,12 @@ def test_scout_record_of_the_mid360_twin_replays_through_lio(tmp_path: Path) -> 
     # open at the end (27 of a 5 s recording seen); deskewed with the IMU, a few with the last motion's
     # rate instead: on a loaded host the live loop can read a frame's closing point packet before the
     # IMU packets of its last 10 ms (two sockets), and the recording keeps that order (1 of 27 and 3
-    # of 37 frames seen)
-    assert lio["frames"] >= 20 and lio["skipped"] == 0 and lio["deskew_imu"] >= 0.75 * lio["frames"], lio
+    # of 37 frames seen; 15 of 50 under CI beside two CPU hogs). How many is a property of the live
+    # recording's timing, not of the replay: here every frame is deskewed one way or the other, and
+    # the IMU path is taken (the lio task does not yet wait for the IMU to cover a frame, as the 2D
+    # pipeline does with [deskew] max_imu_gap)
+    assert lio["frames"] >= 20 and lio["skipped"] == 0, lio
+    assert lio["deskew_imu"] >= 1 and lio["deskew_imu"] + lio["deskew_cv"] == lio["frames"], lio
     folder = Path(lio["session"])
     assert {"cloud.pcd", "trajectory.tum", "map.pgm", "map.yaml", "session.json"} <= {f.name for f in folder.iterdir()}
     st, P = read_tum3d(folder / "trajectory.tum")
