@@ -181,18 +181,24 @@ class LoopCloser:
             self.optimize(prm.graph.max_iterations, prm.optimize_max_seconds)
 
     # -- loops -------------------------------------------------------------------------------------
+    def _older(self, j: int) -> Tuple[np.ndarray, np.ndarray]:
+        """The nodes at least ``loop_min_travel`` older than node ``j`` (indices), and the travel
+        from each of them to ``j``."""
+        travel = self.nodes[j].travel - np.array([n.travel for n in self.nodes[:j]])
+        old = np.flatnonzero(travel >= self.params.loop_min_travel)
+        return old, travel[old]
+
     def _older_nodes(self, j: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The nodes at least ``loop_min_travel`` older than node ``j``: their indices, their
-        distance from it by the graph, and the search radius for each (``loop_radius`` grown with the
-        travel since, before any cap: the local and the wide search cap it differently)."""
+        """:meth:`_older` nodes with their distance from node ``j`` by the graph and the search radius
+        for each (``loop_radius`` grown with the travel since, before any cap: the local and the wide
+        search cap it differently)."""
         prm = self.params
-        travel = np.array([n.travel for n in self.nodes[:j]])
-        old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
+        old, since = self._older(j)
         if old.size == 0:
             return old, np.zeros(0), np.zeros(0)
         X = self.graph.pose_array()
         d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
-        return old, d, prm.loop_radius + prm.loop_radius_per_m * (self.nodes[j].travel - travel[old])
+        return old, d, prm.loop_radius + prm.loop_radius_per_m * since
 
     def candidates(self, j: int) -> List[int]:
         """Older nodes near node ``j`` by the graph (see the module doc), nearest first."""
@@ -338,8 +344,7 @@ class LoopCloser:
         prm = self.params
         X = self.graph.pose_array()
         there = se2.compose(se2.compose(X[p.node_i], p.z), se2.between(X[p.node_j], X[j]))
-        travel = np.array([n.travel for n in self.nodes[:j]])
-        old = np.flatnonzero(self.nodes[j].travel - travel >= prm.loop_min_travel)
+        old, _ = self._older(j)
         if old.size == 0:
             return None
         d = np.hypot(X[old, 0] - there[0], X[old, 1] - there[1])
