@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import tempfile
 import time
 import types
 from pathlib import Path
@@ -44,7 +45,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from runtime.bench.yardstick import in_units, measure
+from runtime.bench.yardstick import in_units, measure, plain_log
 from runtime.bench._common import check, machine, source_file, verdict
 from runtime.commands.common import nonneg_int, positive_float, positive_int
 
@@ -355,8 +356,14 @@ def _yardstick_beside(ys: Optional[Dict[str, Any]]) -> Optional[Callable[[], flo
     measured right before it, and the budget judges the median ratio."""
     if not ys or not ys.get("harness") or not ys.get("log"):
         return None
-    harness, log = Path(ys["harness"]), Path(ys["log"])
-    return lambda: float(measure(harness, log, repeat=1)["cpu_ms_per_match"])
+    harness = Path(ys["harness"])
+    tmp = tempfile.TemporaryDirectory(prefix="scout-csm-")  # lives as long as the function below
+    plain = plain_log(Path(ys["log"]), Path(tmp.name))  # expanded once, not before every pass
+
+    def unit_ms(_tmp: Any = tmp) -> float:
+        return float(measure(harness, plain, repeat=1)["cpu_ms_per_match"])
+
+    return unit_ms
 
 
 def _units_row(fig: Dict[str, Any]) -> Dict[str, Any]:

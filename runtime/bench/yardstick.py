@@ -79,7 +79,7 @@ def seed_args(anchor: Path) -> List[str]:
     return out
 
 
-def _plain_log(log: Path, tmp: Path) -> Path:
+def plain_log(log: Path, tmp: Path) -> Path:
     """CSM's reader takes plain text: a compressed log is expanded into ``tmp`` first."""
     if log.suffix != ".bz2":
         return log
@@ -94,7 +94,7 @@ def measure(harness: Path, log: Path, repeat: int = 3, max_scans: int = 0) -> Di
     was preempted does not count), the per-pass medians and how many pairs matched."""
     cmd = ["taskset", "-c", "0"] if shutil.which("taskset") else []
     with tempfile.TemporaryDirectory(prefix="scout-csm-") as tmp:
-        plain = _plain_log(log, Path(tmp))
+        plain = plain_log(log, Path(tmp))
         cmd += [str(harness), "-repeat", str(repeat), *seed_args(anchor_dir()), "-in", str(plain)]
         if max_scans:
             cmd += ["-max_scans", str(max_scans)]
