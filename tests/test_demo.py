@@ -100,7 +100,8 @@ def test_demo_twins_take_a_loopback_address_nobody_holds() -> None:
     import tempfile
     from pathlib import Path
 
-    from runtime.commands.demo import TWIN_PORTS, demo_config, free_loopback_address
+    from runtime.bench._common import TWIN_PORTS, private_loopback
+    from runtime.commands.demo import demo_config
 
     held = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -113,7 +114,7 @@ def test_demo_twins_take_a_loopback_address_nobody_holds() -> None:
                 cfg = demo_config(profile, Path(d), Path(d), 1.0, 0)
                 ips = {getattr(dev, "device_ip", None) for dev in cfg.enabled_devices().values()} - {None}
                 assert ips and "127.0.0.2" not in ips and all(ip.startswith("127.") for ip in ips)
-        ip = free_loopback_address()
+        ip = private_loopback()
         for port in TWIN_PORTS:  # the address it gives is free on every twin port
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
                 sk.bind((ip, port))

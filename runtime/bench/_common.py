@@ -160,11 +160,38 @@ def proc_memory(pid: Optional[int] = None) -> Dict[str, float]:
 # -- addresses -----------------------------------------------------------------------------------------
 
 
-def private_loopback(salt: int = 0) -> str:
-    """A 127.x.y.z address unlikely to be used by another test or demo running on the same machine at
-    the same time (the emulated sensors bind fixed device ports on their own address)."""
+#: UDP ports the twins bind on their loopback address: the Lakibeam1's source port and the Mid-360's
+#: command, point and IMU ports (runtime.devices.lakibeam/livox config defaults)
+TWIN_PORTS = (2368, 56100, 56300, 56400)
+
+
+def private_loopback(salt: int = 0, ports: Sequence[int] = TWIN_PORTS, tries: int = 64) -> str:
+    """A 127.x.y.z address (all of 127/8 is loopback on Linux) on which the twins' fixed ports are
+    free now, for a bench, a test or ``scout demo`` running beside others on the same machine.
+
+    Why: the twins send from the sensors' real source ports, so two of them on one address collide
+    (two demos both on 127.0.0.2: the second one's Lakibeam twin could not bind 2368 and its demo
+    mapped nothing). A random address, probed by binding each port; ``salt`` keeps the addresses of
+    one rig's twins apart. The last one tried when no probe succeeds (the bind error names it)."""
+    import socket
+
     r = random.Random(os.getpid() * 7919 + salt + int(time.time() * 1000))
-    return f"127.{r.randint(64, 250)}.{r.randint(1, 250)}.{r.randint(2, 250)}"
+    ip = "127.0.0.2"
+    for _ in range(tries):
+        ip = f"127.{r.randint(64, 250)}.{r.randint(1, 250)}.{r.randint(2, 250)}"
+        socks: List[socket.socket] = []
+        try:
+            for port in ports:
+                sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(sk)
+                sk.bind((ip, port))
+            return ip
+        except OSError:
+            continue
+        finally:
+            for sk in socks:
+                sk.close()
+    return ip
 
 
 # -- the rover rig: a pop-up obstacle in front of the driving rover -------------------------------------

@@ -18,13 +18,11 @@ import asyncio
 import json
 import math
 import os
-import random
-import socket
 import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional
 
 import msgspec
 import numpy as np
@@ -57,41 +55,12 @@ def register(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=main)
 
 
-#: UDP ports the twins bind on their loopback address: the Lakibeam1's source port and the Mid-360's
-#: command, point and IMU ports (runtime.devices.lakibeam/livox config defaults)
-TWIN_PORTS = (2368, 56100, 56300, 56400)
-
-
-def free_loopback_address(ports: Sequence[int] = TWIN_PORTS, tries: int = 64) -> str:
-    """A 127.x.y.z address (all of 127/8 is loopback on Linux) on which the twins' fixed ports are free.
-
-    Why: the twins send from the sensors' real source ports, and two demos (or a demo and a test)
-    on one machine both on 127.0.0.2 collided: the second one's Lakibeam twin could not bind
-    2368 and its demo mapped nothing. A random address, probed by binding each port, keeps
-    concurrent demos apart; 127.0.0.2 when no probe succeeds (the error then names the port)."""
-    rng = random.Random()
-    for _ in range(tries):
-        ip = f"127.{rng.randint(0, 255)}.{rng.randint(0, 255)}.{rng.randint(2, 254)}"
-        socks: List[socket.socket] = []
-        try:
-            for port in ports:
-                sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(sk)
-                sk.bind((ip, port))
-            return ip
-        except OSError:
-            continue
-        finally:
-            for sk in socks:
-                sk.close()
-    return "127.0.0.2"
-
-
 def demo_config(profile: str, out: Path, run_dir: Path, speed: float, seed: int) -> Any:
     """The demo's config: the packaged profile with this run's paths filled in."""
     import msgspec
 
     from runtime import config as config_mod
+    from runtime.bench._common import private_loopback
 
     text = (PROFILE_DIR / f"{profile}.toml").read_text()
     data = config_mod.tomllib.loads(text)
@@ -101,7 +70,7 @@ def demo_config(profile: str, out: Path, run_dir: Path, speed: float, seed: int)
     sim["speed"] = speed
     sim["seed"] = seed
     sim.setdefault("loop_motion", False)
-    twin_ip = free_loopback_address()
+    twin_ip = private_loopback()  # a free one: two demos on one machine must not collide
     for dev in data.get("devices", {}).values():
         if str(dev.get("type", "")).endswith("-emulator") and dev.get("device_ip") == "127.0.0.2":
             dev["device_ip"] = twin_ip  # (the packaged profiles' placeholder)
