@@ -111,7 +111,8 @@ class ReplayClock:
 
     :meth:`end_of_input` moves it on by ``margin`` past the last record, as time goes on live after
     the last input: every input deadline (odometry's wait for the IMU: at most ``[deskew]
-    max_imu_gap`` + its grace after a scan's receive time) has passed then, so nothing waits for
+    max_imu_gap`` + its grace after a scan's receive time; the 3D task's, ``[lio] max_imu_wait``) has
+    passed then, so nothing waits for
     input that will not come, and the session still ends at a time that belongs to the recording.
     """
 
@@ -131,7 +132,7 @@ class ReplayClock:
 
 def _input_margin(cfg: ScoutConfig) -> float:
     """How far past the last record the replay clock moves at the end of the input (see ReplayClock)."""
-    return cfg.deskew.max_imu_gap + UPSTREAM_GRACE + 1e-3
+    return max(cfg.deskew.max_imu_gap + UPSTREAM_GRACE, cfg.lio.max_imu_wait) + 1e-3
 
 
 async def _feed(app: App, records: Iterator[Record], clock: ReplayClock, feeders: Dict[str, Any],

@@ -193,7 +193,8 @@ PAIRS = [
         lio_odometry_params,
         settings_only={**{k: "runtime.pipeline3d outputs (cloud.pcd, the height-band grid)" for k in (
             "cloud_voxel", "cloud_max_points", "grid_z_min", "grid_z_max")},
-            **{k: "the live task (runtime/tasks/lio.py)" for k in ("enabled", "use_imu", "deskew", "still_samples", "worker", "worker_nice")}},
+            **{k: "the live task (runtime/tasks/lio.py)" for k in (
+                "enabled", "use_imu", "deskew", "still_samples", "max_imu_wait", "worker", "worker_nice")}},
     ),
 ]
 

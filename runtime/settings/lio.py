@@ -22,6 +22,10 @@ class LioSettings(Section, frozen=True, kw_only=True):
     use_imu: Annotated[bool, doc("live: gyro bias + level start from the first still_samples, IMU rotation prior")] = True
     deskew: Annotated[bool, doc("live: move every point to the frame's last point time (IMU, else last motion)")] = True
     still_samples: Annotated[int, doc("IMU samples at rest at start for the gyro bias and gravity", ge=10)] = 200
+    max_imu_wait: Annotated[
+        float, doc("live: a frame waits this long past its receive time for the IMU sample at its last point "
+                   "(a loaded loop reads the IMU socket's backlog after the points'); then the last motion "
+                   "deskews it (counted: imu_timeouts)", "s", ge=0, le=1)] = 0.1
     worker: Annotated[
         Literal["thread", "process"],
         doc("live: register on a worker thread, or in a child process (no interpreter lock shared with the "

@@ -3,15 +3,19 @@
 Subscribes ``cloud`` (PointCloud, per-point times in ``time_offsets`` relative to ``stamp``) with a
 mailbox of one (latest wins: a frame that arrives while the previous one is still being registered
 replaces the waiting one; the replaced frames are counted as ``skipped``) and ``imu.livox``
-(ImuSample, every sample kept in a bounded window). Per processed frame, on a worker so the event
-loop (and the safety chain on it) never waits for a registration (``[lio] worker``: a thread, which
-shares the interpreter lock with the loop, or a child process, which does not):
+(ImuSample, every sample kept in a bounded window). A frame taken from the mailbox waits, at most
+``[lio] max_imu_wait`` past its receive time, for the IMU sample at its last point (:class:`ImuHold`:
+a loaded loop reads the IMU socket's backlog after the points'); frames arriving meanwhile wait in
+the mailbox of one (latest wins), the held one is not replaced. Per processed frame, on a worker so
+the event loop (and the safety chain on it) never waits for a registration (``[lio] worker``: a
+thread, which shares the interpreter lock with the loop, or a child process, which does not):
 
 1. the gyro bias and the level start come from the first ``still_samples`` IMU samples (the carrier
    holds still at start, as with the 2D handheld);
 2. every point is moved to the frame's last point time with the IMU rotation (bias removed) and the
-   last motion's translation (:func:`algos.deskew3d.deskew`); without IMU samples covering the frame,
-   the last motion's rotation rate is used instead;
+   last motion's translation (:func:`algos.deskew3d.deskew`); without IMU samples covering the frame
+   (the wait ran out: ``imu_timeouts``; or the IMU is quiet), the last motion's rotation rate is used
+   instead (``deskew_cv``);
 3. the IMU propagates the prior from the last processed frame (:func:`algos.deskew3d.imu_motion`: the
    gyro's rotation, the level specific force integrated twice; frames skipped latest-wins leave gaps
    of seconds on a loaded host); :class:`runtime.pipeline3d.Pipeline3D` registers the frame and grows
@@ -23,7 +27,9 @@ rotation rate, and ``keyframe``; its ``stamp`` is the frame's reference time (th
 
 Replay (``scout replay`` of a recording or a pcap): the task reads no clock (every time it uses is a
 message's), keeps ``imu.livox`` drained between frames and reports itself busy while a frame is in
-hand (``app.idle_checks``), so the replay feeds the next record only after the registration; and
+hand (``app.idle_checks``; idle while it waits for IMU records not replayed yet, its deadline measured
+on the replay clock from the recorded receive times), so the replay feeds the next record only after
+the registration; and
 there every cloud is queued (policy ``all``), not latest-wins, so a slow host cannot skip a frame and
 two replays of one input give the same trajectory.
 
@@ -49,6 +55,7 @@ from algos.deskew3d import deskew, gravity_start, imu_motion, motion_rates
 from algos.odometry3d import Frame3D
 from drivers.formats import atomic
 from drivers.formats.poses3d import rotations_to_quat
+from runtime.aio import wait_event
 from runtime.messages import ImuSample, Odometry, PointCloud
 from runtime.pipeline3d import Pipeline3D
 from runtime.supervisor import ORDER_ALGO, TaskSpec, TaskState
@@ -67,6 +74,13 @@ IMU_WINDOW = 4000
 
 #: The topic of the 3D pose, one Odometry message per processed frame.
 TOPIC = "odom.lio"
+
+#: How far (s) the IMU samples may fall short of a frame's ends and still cover it (two IMU periods).
+COVER_SLACK = 0.01
+
+#: A frame does not wait for the IMU when its newest sample is older than this (s) before the frame's
+#: end: the IMU is off or down, and every frame would otherwise wait ``max_imu_wait`` for nothing.
+IMU_QUIET = 1.0
 
 
 class LioRunner:
@@ -95,8 +109,8 @@ class LioRunner:
 
     def _imu_window(self, t0: float, t1: float) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """``(times, gyro, accel)`` of the samples covering ``[t0, t1]``, or None."""
-        rows = [s for s in self.imu if t0 - 0.01 <= s[0] <= t1 + 0.01]
-        if len(rows) < 2 or rows[0][0] > t0 or rows[-1][0] < t1 - 0.01:
+        rows = [s for s in self.imu if t0 - COVER_SLACK <= s[0] <= t1 + COVER_SLACK]
+        if len(rows) < 2 or rows[0][0] > t0 or rows[-1][0] < t1 - COVER_SLACK:
             return None
         return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows]), np.stack([r[2] for r in rows])
 
@@ -162,10 +176,11 @@ class LioRunner:
         f = self.process(cloud)
         return (None if f is None else self.message(f, cloud)), self.snapshot()
 
-    def save(self, maps_dir: str, skipped: int = 0) -> str:
+    def save(self, maps_dir: str, loop_counters: Optional[Dict[str, int]] = None) -> str:
         """Write the session (on the worker); the folder, or "" when nothing was processed.
-        ``skipped``: the frames the loop side replaced latest-wins (counted there)."""
-        self.counters["skipped"] = skipped
+        ``loop_counters``: what the loop side counted (:attr:`LioTask.counters`: frames replaced
+        latest-wins, IMU waits and timeouts), for ``session.json``."""
+        self.counters.update(loop_counters or {})
         if self.pipe is None or not self.pipe.run.odometry.poses:
             return ""
         folder = atomic.new_session_folder(maps_dir)
@@ -205,16 +220,67 @@ def _child_step(imus: List[ImuSample], cloud: PointCloud) -> Tuple[Optional[Odom
     return _CHILD.step(imus, cloud)
 
 
-def _child_save(maps_dir: str, skipped: int) -> str:
+def _child_save(maps_dir: str, loop_counters: Dict[str, int]) -> str:
     assert _CHILD is not None
-    return _CHILD.save(maps_dir, skipped)
+    return _CHILD.save(maps_dir, loop_counters)
+
+
+class ImuHold:
+    """The loop side's IMU samples between frames, and the rule that decides which go with a frame.
+
+    Why a frame waits: the Mid-360 sends points and IMU through two sockets, and a loaded loop can read
+    a frame's closing point packet before the IMU packets of its last milliseconds (15 of 50 frames in
+    CI beside two CPU hogs); without them the frame is deskewed with the last motion. So a frame waits
+    until a sample at or after its last point's time (less :data:`COVER_SLACK`) has been received,
+    at most ``[lio] max_imu_wait`` past the frame's receive time (``cloud.recv``, on ``app.clock``).
+    Frame and IMU stamps are both the sensor's time mapped by the decoder's one clock mapping per time
+    base, so comparing them compares sensor times, not arrival order.
+
+    What goes with the frame depends only on stamps and receive times (a replay gives the worker the
+    same samples as the live run): the held samples received by the deadline, up to and including the
+    first that reaches the frame's end; later ones stay for the next frame (both are prefixes of the
+    stream, so the worker still gets every sample once, in order)."""
+
+    def __init__(self) -> None:
+        self.held: Deque[ImuSample] = collections.deque(maxlen=IMU_WINDOW)
+        self.arrived = asyncio.Event()
+        #: ``(recv, stamp)`` of the last sample given to the worker (the IMU's "last seen" once released)
+        self.last_given: Optional[Tuple[float, float]] = None
+
+    def add(self, m: ImuSample) -> None:
+        self.held.append(m)
+        self.arrived.set()
+
+    def needed_until(self, cloud: PointCloud) -> Optional[float]:
+        """The stamp a sample must reach to cover ``cloud`` (its last point's time, less the slack),
+        or None when the IMU has been quiet for :data:`IMU_QUIET` before the frame was received."""
+        end = float(cloud.stamp) + (float(np.max(cloud.time_offsets)) if len(cloud.time_offsets) else 0.0)
+        newest = next((float(m.stamp) for m in reversed(self.held) if m.recv <= cloud.recv), None)
+        if newest is None and self.last_given is not None and self.last_given[0] <= cloud.recv:
+            newest = self.last_given[1]
+        if newest is None or end - newest > IMU_QUIET:
+            return None
+        return end - COVER_SLACK
+
+    def covered(self, need: float, deadline: float) -> bool:
+        """Whether a sample received by ``deadline`` reaches ``need``."""
+        return any(m.stamp >= need and m.recv <= deadline for m in self.held)
+
+    def release(self, need: Optional[float], deadline: float) -> List[ImuSample]:
+        """The samples for the frame (see the class doc; ``need`` None: every one held)."""
+        out: List[ImuSample] = []
+        while self.held and (need is None or (self.held[0].recv <= deadline and (not out or out[-1].stamp < need))):
+            out.append(self.held.popleft())
+        if out:
+            self.last_given = (float(out[-1].recv), float(out[-1].stamp))
+        return out
 
 
 class LioTask:
     """The loop side: the worker (a thread with the runner here, or a child process holding it), what
     the status shows (the last snapshot the worker returned) and the replay's busy flag."""
 
-    def __init__(self, lio: Any, mapping: Any) -> None:
+    def __init__(self, lio: Any, mapping: Any, clock: Any = time.monotonic) -> None:
         if lio.worker == "process":
             # spawn: a fresh interpreter (forking a process with running threads and a loop is unsafe)
             self.pool: Executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
@@ -225,18 +291,58 @@ class LioTask:
             runner = LioRunner(lio, mapping)
             self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scout-lio")
             self.step_fn, self.save_fn = runner.step, runner.save
+        self.clock = clock
         self.snap: Dict[str, Any] = {"frames": 0}
-        self.skipped = 0
+        #: the loop side's counters: frames replaced latest-wins, frames that waited for the IMU, and
+        #: those whose wait ran out (deskewed with the last motion)
+        self.counters: Dict[str, int] = {"skipped": 0, "imu_waits": 0, "imu_timeouts": 0}
         self.session = ""
         #: True from taking a cloud until its result is published (the replay waits on it).
         self.busy = False
+        #: While a frame waits for the IMU: its deadline on ``clock``.
+        self.waiting_until: Optional[float] = None
+
+    @property
+    def skipped(self) -> int:
+        return self.counters["skipped"]
 
     def status(self) -> Dict[str, Any]:
-        return dict(self.snap, skipped=self.skipped, session=self.session or self.snap.get("session", ""))
+        return dict(self.snap, **self.counters, session=self.session or self.snap.get("session", ""))
 
     def idle(self) -> bool:
-        """For replay: no frame in hand."""
-        return not self.busy
+        """For replay: no frame in hand, or one waiting for IMU samples not replayed yet while the
+        replay clock is before its deadline."""
+        w = self.waiting_until
+        return not self.busy or (w is not None and self.clock() <= w)
+
+
+async def _await_imu(app: "App", task: LioTask, hold: ImuHold, imus: Any, need: float, deadline: float) -> None:
+    """Collect IMU samples until one received by ``deadline`` reaches ``need``, or until none can any
+    more (the clock is past the deadline and the mailbox is empty). A frame arriving meanwhile waits in
+    the mailbox of one (latest wins, counted as skipped); the held frame is not replaced: its wait is
+    bounded by ``max_imu_wait``, shorter than a frame period."""
+    task.waiting_until = deadline
+    task.counters["imu_waits"] += 1
+    waiting = ("cloud", "lio")  # the clouds queued behind (replay) wait with this one
+    app.waiting_on_input.add(waiting)
+    try:
+        while True:
+            for m in imus.drain():
+                hold.add(m)
+            if hold.covered(need, deadline):
+                return
+            if app.clock() > deadline and not len(imus):
+                task.counters["imu_timeouts"] += 1
+                return
+            if app.replay:
+                # the replay clock moves only as records are fed; the replay sees the task idle meanwhile
+                await asyncio.sleep(0.0005)
+                continue
+            hold.arrived.clear()
+            await wait_event(hold.arrived, max(deadline - app.clock(), 0.0) + 0.001)
+    finally:
+        task.waiting_until = None
+        app.waiting_on_input.discard(waiting)
 
 
 async def _run(app: "App", task: LioTask, state: TaskState) -> None:
@@ -247,14 +353,15 @@ async def _run(app: "App", task: LioTask, state: TaskState) -> None:
     else:
         clouds = app.bus.subscribe("cloud", "lio", depth=1, policy="latest")
     imus = app.bus.subscribe("imu.livox", "lio-imu", depth=IMU_DEPTH, policy="all")
-    held: Deque[ImuSample] = collections.deque(maxlen=IMU_WINDOW)
+    hold = ImuHold()
+    c = app.cfg.lio
     loop = asyncio.get_running_loop()
 
     async def hold_imu() -> None:
         # Keeps the IMU mailbox empty between frames (the replay sees it drained); the samples go to
-        # the worker with the next frame. Only the loop thread touches ``held``.
+        # the worker with the frames they cover. Only the loop thread touches ``hold``.
         while True:
-            held.append(await imus.get())
+            hold.add(await imus.get())
 
     holder = asyncio.ensure_future(hold_imu())
     try:
@@ -262,10 +369,14 @@ async def _run(app: "App", task: LioTask, state: TaskState) -> None:
             cloud = await clouds.get()
             task.busy = True
             try:
-                held.extend(imus.drain())
-                batch = list(held)
-                held.clear()
-                task.skipped = clouds.dropped
+                for m in imus.drain():
+                    hold.add(m)
+                need = hold.needed_until(cloud) if c.use_imu else None
+                deadline = float(cloud.recv) + c.max_imu_wait
+                if need is not None and not hold.covered(need, deadline):
+                    await _await_imu(app, task, hold, imus, need, deadline)
+                batch = hold.release(need, deadline)
+                task.counters["skipped"] = clouds.dropped
                 t0 = time.perf_counter()
                 msg, task.snap = await loop.run_in_executor(task.pool, task.step_fn, batch, cloud)
                 if msg is not None:
@@ -283,15 +394,16 @@ def build(app: "App") -> List[TaskSpec]:
     c = app.cfg.lio
     if not c.enabled:
         return []
-    task = LioTask(c, app.cfg.mapping)
+    task = LioTask(c, app.cfg.mapping, app.clock)
     app.status_providers["lio"] = task.status
     app.idle_checks.append(task.idle)
-    app.summary_providers["lio"] = lambda: f"lio {task.snap.get('frames', 0)} frames, {task.skipped} skipped"
+    app.summary_providers["lio"] = lambda: (f"lio {task.snap.get('frames', 0)} frames, {task.skipped} skipped, "
+                                            f"{task.counters['imu_timeouts']} IMU timeouts")
 
     async def shutdown() -> None:
         try:
             task.session = await asyncio.get_running_loop().run_in_executor(task.pool, task.save_fn,
-                                                                            app.cfg.mapping.maps_dir, task.skipped)
+                                                                            app.cfg.mapping.maps_dir, dict(task.counters))
             if task.session:
                 log.info("3D session saved in %s", task.session)
         except atomic.MapSaveError as e:
