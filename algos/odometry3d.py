@@ -23,7 +23,7 @@ Per frame (points in the sensor frame, one stamp):
    matched fewer than ``min_inliers`` points is rejected (the prediction stands, the map skips it);
 5. on a keyframe (moved ``keyframe_distance`` m or turned ``keyframe_angle`` rad since the last
    one; 0 and 0 make every frame one) ``frame`` is added to the :class:`algos.voxelmap.VoxelMap`
-   (``voxel_size``, ``max_points_per_voxel``, radius ``map_distance``).
+   (``voxel_size``, ``max_points_per_voxel``, radius ``map_distance``, at most ``map_max_points``).
 """
 
 from __future__ import annotations
@@ -41,6 +41,15 @@ from algos.voxelmap import VoxelMap, voxel_downsample
 #: (a loaded host, lost packets) can end a few ms after the previous one, and the registration noise
 #: over that span, as a velocity, would throw the next time-scaled prediction metres off.
 MIN_VELOCITY_SPAN = 0.02
+
+#: Longest stretch of rejected frames across which the IMU carries the last registered velocity on
+#: (``MAX_CARRY`` s and ``MAX_CARRY_FRAMES`` frames, both: a loaded live run registers one frame in
+#: 15 at times, and a walker keeps walking through such a gap): beyond it the velocity is taken as
+#: zero. Carried on for good, the accelerometer's error (level, scale: ~0.1 m/s^2) integrates without
+#: bound: a live run on a loaded host that lost the map (every frame rejected from 70 s on) was
+#: predicted 17 km away 70 s later, at a growing speed.
+MAX_CARRY = 1.0
+MAX_CARRY_FRAMES = 5
 
 #: ``(R_rel (3, 3), A (3,), D (3,))``: the IMU's motion between two frames (:func:`algos.deskew3d.imu_motion`)
 ImuMotion = Tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -62,6 +71,7 @@ class Odometry3DParams:
     min_range: float
     max_range: float
     map_distance: float
+    map_max_points: int
     initial_threshold: float
     min_motion: float
     max_iterations: int
@@ -96,7 +106,7 @@ class Odometry3D:
 
     def __init__(self, params: Odometry3DParams, initial: Optional[np.ndarray] = None) -> None:
         self.p = params
-        self.map = VoxelMap(params.voxel_size, params.max_points_per_voxel, params.map_distance)
+        self.map = VoxelMap(params.voxel_size, params.max_points_per_voxel, params.map_distance, params.map_max_points)
         self.threshold = AdaptiveThreshold(ThresholdParams(params.initial_threshold, params.min_motion, params.max_range))
         self._reg = RegisterParams(params.max_iterations, params.convergence, params.prior_translation)
         self.pose = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
@@ -114,6 +124,9 @@ class Odometry3D:
         #: between them (None until a frame came with ``imu_motion``)
         self.world_velocity: Optional[np.ndarray] = None
         self._last_registered = False
+        #: the stamp of the last frame whose registration was accepted, and the rejected ones since
+        self._registered_at: Optional[float] = None
+        self._rejected_run = 0
 
     def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None,
                    imu_motion: Optional[ImuMotion] = None) -> np.ndarray:
@@ -168,8 +181,10 @@ class Odometry3D:
             self.world_velocity = moved / span if imu_motion is None else (moved - imu_motion[2]) / span + imu_motion[1]
         elif imu_motion is not None and self.world_velocity is not None:
             # one of the two poses is a prediction (a rejected frame): its error over the span would
-            # be a velocity; the IMU carries the last one on instead
-            self.world_velocity = self.world_velocity + imu_motion[1]
+            # be a velocity; the IMU carries the last one on instead, for MAX_CARRY s at most
+            lost = self._rejected_run >= MAX_CARRY_FRAMES and (
+                self._registered_at is None or float(stamp) - self._registered_at > MAX_CARRY)
+            self.world_velocity = np.zeros(3) if lost else self.world_velocity + imu_motion[1]
 
     def preprocess(self, points: np.ndarray) -> tuple:
         """``(frame, source, frame_index)`` of a raw frame (see the module doc, steps 1-2);
@@ -218,6 +233,7 @@ class Odometry3D:
                 pose, cov, its, n_in, rms = pred, np.full((6, 6), np.inf), (r.iterations if r else 0), \
                     (r.inliers if r else 0), (r.rms if r else 0.0)
                 self.rejected += 1
+                self._rejected_run += 1
             else:
                 assert r is not None
                 pose, cov, its, n_in, rms = r.pose, r.covariance, r.iterations, r.inliers, r.rms
@@ -225,6 +241,8 @@ class Odometry3D:
         self.delta = se3.inv(self.pose) @ pose
         self._update_velocity(stamp, pose, imu_motion, not rejected and self._last_registered)
         self._last_registered = not rejected
+        if not rejected:
+            self._registered_at, self._rejected_run = float(stamp), 0
         self.pose = pose
         key = not rejected and self._is_keyframe(pose)
         fw = se3.transform(pose, frame) if key else np.zeros((0, 3))

@@ -7,7 +7,11 @@ groups points by voxel; no Python dict, no per-point loop.
 :class:`VoxelMap` keeps at most ``max_points_per_voxel`` points in each voxel of ``voxel_size`` (the
 first ones that arrived: later points of a full voxel add nothing new at that resolution), and drops
 every point further than ``max_distance`` from the sensor at each update, so its size is bounded by the
-volume of that ball whatever the length of the run. The points are kept sorted by voxel key: the
+volume of that ball whatever the length of the run; and, with ``max_points``, by a count: a 40 m ball
+at 0.5 m voxels holds millions of points, and an odometry that drifts over laps (no loop closure)
+smears the same walls into new voxels lap after lap, so without the count the map grew by thousands of
+points a minute (247,000 after 30 min) and, with the arrays an update copies, ~200 bytes a point of
+peak memory. Beyond the count the farthest points go first: the ball shrinks for that update. The points are kept sorted by voxel key: the
 existing points are one sorted run, so numpy's stable sort (timsort) of existing + new costs about
 the new points' sort plus one merge. :meth:`VoxelMap.tree` is a ``scipy.spatial.cKDTree`` over all
 map points, rebuilt only when the map changed, used for every correspondence query of a frame.
@@ -46,12 +50,17 @@ class VoxelMap:
     """Bounded local map of points, at most ``max_points_per_voxel`` per voxel of ``voxel_size``,
     none further than ``max_distance`` from the last sensor position."""
 
-    def __init__(self, voxel_size: float, max_points_per_voxel: int, max_distance: float) -> None:
-        if voxel_size <= 0 or max_points_per_voxel < 1 or max_distance <= 0:
-            raise ValueError("voxel_size > 0, max_points_per_voxel >= 1 and max_distance > 0 are required")
+    def __init__(self, voxel_size: float, max_points_per_voxel: int, max_distance: float, max_points: int = 0) -> None:
+        if voxel_size <= 0 or max_points_per_voxel < 1 or max_distance <= 0 or max_points < 0:
+            raise ValueError("voxel_size > 0, max_points_per_voxel >= 1, max_distance > 0 and max_points >= 0 "
+                             "are required")
         self.voxel_size = float(voxel_size)
         self.cap = int(max_points_per_voxel)
         self.max_distance = float(max_distance)
+        #: at most this many points in all (0: no cap but the ball's)
+        self.max_points = int(max_points)
+        #: points the ``max_points`` cap dropped so far
+        self.trimmed = 0
         self.points = np.zeros((0, 3))
         self.keys = np.zeros(0, dtype=np.int64)
         self.normals = np.zeros((0, 3))
@@ -70,7 +79,8 @@ class VoxelMap:
         return int(np.count_nonzero(np.diff(self.keys)) + 1) if self.keys.size else 0
 
     def update(self, points_world: np.ndarray, sensor_position: np.ndarray) -> None:
-        """Add points (world frame), then drop those further than ``max_distance`` from the sensor."""
+        """Add points (world frame), then drop those further than ``max_distance`` from the sensor,
+        and beyond ``max_points`` the farthest (the ball shrinks for this update: see the class doc)."""
         pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(sensor_position, dtype=np.float64).reshape(3)
         if pts.shape[0]:
@@ -87,11 +97,21 @@ class VoxelMap:
             keep = order[rank < self.cap]
             self.points, self.keys, self.normals, self._pending = allp[keep], allk[keep], alln[keep], allq[keep]
         d = self.points - origin
-        near = np.einsum("ij,ij->i", d, d) <= self.max_distance ** 2
+        d2 = np.einsum("ij,ij->i", d, d)
+        near = d2 <= self.max_distance ** 2
+        if self.max_points and int(np.count_nonzero(near)) > self.max_points:
+            nearest = np.zeros(near.size, dtype=bool)
+            nearest[np.argpartition(np.where(near, d2, np.inf), self.max_points - 1)[: self.max_points]] = True
+            self.trimmed += int(np.count_nonzero(near)) - self.max_points
+            near &= nearest
         if not near.all():
             self.points, self.keys = self.points[near], self.keys[near]
             self.normals, self._pending = self.normals[near], self._pending[near]
         self._tree = None
+
+    def nbytes(self) -> int:
+        """Bytes of the map's arrays (not its KD-tree, which scipy allocates outside numpy)."""
+        return int(self.points.nbytes + self.keys.nbytes + self.normals.nbytes + self._pending.nbytes)
 
     def estimate_normals(self, neighbours: int, planarity: float) -> int:
         """Normals of the points added since the last call, from their ``neighbours`` nearest map
@@ -126,37 +146,75 @@ class VoxelMap:
 class VoxelCloud:
     """A global cloud for saving (``cloud.pcd``): one point per voxel of ``voxel`` (the first seen),
     at most ``max_points``: when it would grow past that, the voxel doubles and the cloud is thinned
-    to it, so memory stays bounded on any length of run and the cloud stays evenly spread."""
+    to it, so memory stays bounded on any length of run and the cloud stays evenly spread.
+
+    Memory (issue 17, a 30 min run): points and intensities are kept as float32 (what ``cloud.pcd``
+    stores) in buffers that grow by half when full, and the voxel keys sorted beside them; a batch's
+    new voxels are found by binary search in those keys. So a keyframe costs its own points plus one
+    copy of the keys (8 bytes a point), not several copies of the whole cloud: 24-36 bytes a point
+    held, where the concatenating version held 40 and made about 60 more of temporaries per add."""
 
     def __init__(self, voxel: float, max_points: int) -> None:
         if voxel <= 0 or max_points < 1:
             raise ValueError("voxel > 0 and max_points >= 1 are required")
         self.voxel = float(voxel)
         self.max_points = int(max_points)
-        self.points = np.zeros((0, 3))
-        self.intensity = np.zeros(0)
-        self._keys = np.zeros(0, dtype=np.int64)
+        self._n = 0
+        self._xyz = np.zeros((0, 3), dtype=np.float32)
+        self._inten = np.zeros(0, dtype=np.float32)
+        self._keys = np.zeros(0, dtype=np.int64)  # sorted: the occupied voxels
 
     def __len__(self) -> int:
-        return int(self.points.shape[0])
+        return self._n
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) float32, in the order the voxels were first seen (a view: copy to keep)."""
+        return self._xyz[: self._n]
+
+    @property
+    def intensity(self) -> np.ndarray:
+        """(N,) float32 (a view)."""
+        return self._inten[: self._n]
+
+    def nbytes(self) -> int:
+        """Bytes held by the buffers (their capacity, not only the points in use)."""
+        return int(self._xyz.nbytes + self._inten.nbytes + self._keys.nbytes)
+
+    def _reserve(self, n: int) -> None:
+        cap = self._xyz.shape[0]
+        if n <= cap:
+            return
+        cap = max(n, cap + cap // 2, 1024)
+        xyz = np.empty((cap, 3), dtype=np.float32)
+        inten = np.empty(cap, dtype=np.float32)
+        xyz[: self._n], inten[: self._n] = self.points, self.intensity
+        self._xyz, self._inten = xyz, inten
 
     def add(self, points: np.ndarray, intensity: Optional[np.ndarray] = None) -> None:
         """Add world points (and their intensities; zeros when absent)."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        inten = np.zeros(pts.shape[0]) if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(-1)
         keys = voxel_keys(pts, self.voxel)
-        _, first = np.unique(keys, return_index=True)
-        new = first[~np.isin(keys[first], self._keys, assume_unique=True)]
-        self.points = np.concatenate([self.points, pts[new]])
-        self.intensity = np.concatenate([self.intensity, inten[new]])
-        self._keys = np.union1d(self._keys, keys[new])
-        while self.points.shape[0] > self.max_points:
+        uk, first = np.unique(keys, return_index=True)
+        pos = np.searchsorted(self._keys, uk)
+        seen = np.zeros(uk.size, dtype=bool)
+        inside = pos < self._keys.size
+        seen[inside] = self._keys[pos[inside]] == uk[inside]
+        new = first[~seen]
+        m = self._n + new.size
+        self._reserve(m)
+        self._xyz[self._n: m] = pts[new]
+        self._inten[self._n: m] = 0.0 if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(-1)[new]
+        self._n = m
+        self._keys = np.insert(self._keys, pos[~seen], uk[~seen])
+        while self._n > self.max_points:
             self.voxel *= 2.0
-            k = voxel_keys(self.points, self.voxel)
-            self._keys, idx = np.unique(k, return_index=True)
+            self._keys, idx = np.unique(voxel_keys(self.points.astype(np.float64), self.voxel), return_index=True)
             idx.sort()
-            self.points, self.intensity = self.points[idx], self.intensity[idx]
-        if self._keys.size != self.points.shape[0]:  # pragma: no cover - invariant
+            k = idx.size
+            self._xyz[:k], self._inten[:k] = self._xyz[idx], self._inten[idx]
+            self._n = k
+        if self._keys.size != self._n:  # pragma: no cover - invariant
             raise AssertionError("voxel cloud keys out of step")
 
 

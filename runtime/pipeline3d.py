@@ -118,7 +118,7 @@ class Pipeline3D:
         extra = {CLOUD_PCD: encode_pcd(c.points, c.intensity), TRAJECTORY: encode_tum3d(st, P)}
         info = dict(meta or {})
         info["lio"] = {"frames": self.run.counters["frames"], "keyframes": self.run.counters["keyframes"],
-                       "rejected": self.run.odometry.rejected,
+                       "rejected": self.run.odometry.rejected, "map_trimmed": self.run.odometry.map.trimmed,
                        "cloud_points": len(c), "cloud_voxel_m": c.voxel, "cpu_ms_median": self.cpu_median_ms()}
         m = self.mapping  # session.mcap as in 2D ([mapping] mcap), with the voxel map as /cloud
         return save_session(folder, self.run.grid, planar, info, occupied_thresh=occupied_thresh,

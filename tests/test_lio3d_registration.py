@@ -94,6 +94,29 @@ def test_voxel_map_bounds() -> None:
     assert m.voxels() == np.unique(m.keys).size
 
 
+def test_voxel_map_point_cap_keeps_the_nearest() -> None:
+    # An odometry drifting over laps smears walls into new voxels: the ball alone does not bound the
+    # map then (issue 17, 247,000 points after 30 min); max_points does, dropping the farthest first.
+    rng = np.random.default_rng(4)
+    m = VoxelMap(0.5, 20, 40.0, max_points=5000)
+    for i in range(40):
+        c = np.array([0.3 * i, 0.1 * i, 0.0])
+        m.update(c + rng.uniform(-20, 20, (4000, 3)), c)
+        assert len(m) <= 5000
+        assert np.all(np.diff(m.keys) >= 0) and np.array_equal(m.keys, voxel_keys(m.points, 0.5))
+    assert m.trimmed > 0 and len(m) == 5000 and m.nbytes() == 5000 * (24 + 8 + 24 + 1)
+    # what a last update keeps are the nearest points: the new ones near the sensor are all in
+    c = np.array([13.0, 4.0, 0.0])
+    near = c + rng.uniform(-2, 2, (300, 3))
+    before = m.points.copy()
+    m.update(near, c)
+    d_kept = np.linalg.norm(m.points - c, axis=1)
+    assert len(m) == 5000 and d_kept.max() <= 40.0 and all(tuple(p) in {tuple(q) for q in m.points} for p in near)
+    kept = {tuple(p) for p in m.points}
+    dropped = np.array([p for p in before if tuple(p) not in kept])
+    assert dropped.size == 0 or np.linalg.norm(dropped - c, axis=1).min() >= d_kept.max() - 1e-9
+
+
 def test_voxel_map_keeps_existing_points_first() -> None:
     m = VoxelMap(1.0, 2, 100.0)
     m.update(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2]]), np.zeros(3))
@@ -110,6 +133,28 @@ def test_voxel_cloud_is_capped_and_spread() -> None:
     assert c.voxel > 0.1 and c.intensity.shape == (len(c),)
     _, n = np.unique(voxel_keys(c.points, c.voxel), return_counts=True)
     assert n.max() == 1
+
+
+def test_voxel_cloud_keeps_the_first_point_per_voxel_in_bounded_buffers() -> None:
+    rng = np.random.default_rng(6)
+    c = VoxelCloud(0.2, 200_000)
+    seen: dict = {}
+    order = []
+    for _ in range(20):  # overlapping batches: most voxels are seen again
+        p = rng.uniform(0, 8, (3000, 3))
+        inten = rng.uniform(0, 255, 3000)
+        c.add(p, inten)
+        k = voxel_keys(p, 0.2)
+        _, first = np.unique(k, return_index=True)  # a batch's new voxels, in key order
+        for i in first:
+            if int(k[i]) not in seen:
+                seen[int(k[i])] = (p[i], inten[i])
+                order.append(int(k[i]))
+    assert len(c) == len(order) and c.points.dtype == np.float32
+    assert np.allclose(c.points, np.float32([seen[k][0] for k in order]))
+    assert np.allclose(c.intensity, np.float32([seen[k][1] for k in order]))
+    # held: float32 x y z + intensity and an int64 key a point, in buffers at most 1.5x full
+    assert 24 * len(c) <= c.nbytes() <= 36 * len(c) + 24 * 1024
 
 
 def test_adaptive_threshold_blends_with_the_initial_value() -> None:

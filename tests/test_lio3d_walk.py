@@ -114,3 +114,23 @@ def test_a_partial_frame_is_rejected_and_a_short_span_keeps_the_velocity() -> No
     assert np.allclose(f.pose, pred) and not np.isfinite(f.covariance).any()
     odo.process(se3.transform(se3.inv(T), room), 0.305, time_scaled=True)  # 5 ms later
     assert np.allclose(odo.velocity[0], v)
+
+
+def test_a_lost_odometry_does_not_run_away_on_the_accelerometer() -> None:
+    """Every frame rejected (too few points to register) while the IMU reports a small constant
+    acceleration error (0.1 m/s^2): the last velocity is carried for MAX_CARRY s and MAX_CARRY_FRAMES
+    frames, then taken as zero, so the prediction drifts by the acceleration over each gap only, not
+    quadratically (before: 0.5 * 0.1 * 20^2 = 20 m over these 20 s; a loaded live run was 17 km off)."""
+    rng = np.random.default_rng(8)
+    odo = Odometry3D(odometry_params(LioSettings(voxel_size=0.5)))
+    room = _room(rng, 20000)
+    odo.process(room, 0.0, time_scaled=True)
+    odo.process(room, 0.1, time_scaled=True)  # registered: the map, and a velocity of zero
+    dt, a = 0.1, np.array([0.1, 0.0, 0.0])
+    motion = (np.eye(3), a * dt, 0.5 * a * dt * dt)
+    for k in range(200):
+        f = odo.process(room[:3], 0.2 + k * dt, time_scaled=True, imu_motion=motion)
+        assert not f.keyframe
+    assert odo.rejected == 200
+    assert np.allclose(odo.world_velocity, 0.0)
+    assert float(np.linalg.norm(odo.pose[:3, 3])) < 0.2, odo.pose[:3, 3]

@@ -52,6 +52,9 @@ class LioSettings(Section, frozen=True, kw_only=True):
     min_range: Annotated[float, doc("points nearer the sensor are dropped (carrier, rover body)", "m", ge=0)] = 0.0
     max_range: Annotated[float, doc("points farther are dropped; also the threshold's lever arm", "m", gt=0)] = 100.0
     map_distance: Annotated[float, doc("map points farther than this from the sensor are dropped", "m", gt=0)] = 100.0
+    map_max_points: Annotated[
+        int, doc("local map point cap, the farthest dropped first (a drifting odometry smears walls into new "
+                 "voxels lap after lap; ~300 bytes of peak memory a point)", ge=1000)] = 250_000
     initial_threshold: Annotated[float, doc("adaptive threshold before any motion was seen", "m", gt=0)] = 2.0
     min_motion: Annotated[float, doc("prediction deviations below this do not update the threshold", "m", ge=0)] = 0.1
     max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame", ge=1, le=1000)] = 500
@@ -70,7 +73,8 @@ class LioSettings(Section, frozen=True, kw_only=True):
     # -- outputs -----------------------------------------------------------------------------------
     cloud_voxel: Annotated[float, doc("cloud.pcd keeps one point per voxel of this size", "m", gt=0.01)] = 0.2
     cloud_max_points: Annotated[
-        int, doc("cloud.pcd point cap (the voxel grows until the cloud fits)", ge=1000)] = 2_000_000
+        int, doc("cloud.pcd point cap (the voxel doubles until the cloud fits; 24-36 bytes a point: 1 GB "
+                 "boards)", ge=1000)] = 1_000_000
     grid_z_min: Annotated[float, doc("lower edge of the height band cut into map.pgm (world z)", "m")] = -0.3
     grid_z_max: Annotated[float, doc("upper edge of the height band", "m")] = 0.5
 

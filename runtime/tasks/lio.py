@@ -198,7 +198,9 @@ class LioRunner:
             out["cpu_ms_median"] = round(self.pipe.cpu_median_ms(), 2)
             out["map_points"] = len(self.pipe.run.odometry.map)
             out["rejected"] = self.pipe.run.odometry.rejected  # too few matches: the prediction was kept
+            out["map_trimmed"] = self.pipe.run.odometry.map.trimmed  # dropped by [lio] map_max_points
             out["cloud_points"] = len(self.pipe.run.cloud)
+            out["cloud_voxel_m"] = self.pipe.run.cloud.voxel  # grown from [lio] cloud_voxel at the cap
         return out
 
 
@@ -231,7 +233,7 @@ class ImuHold:
     Why a frame waits: the Mid-360 sends points and IMU through two sockets, and a loaded loop can read
     a frame's closing point packet before the IMU packets of its last milliseconds (15 of 50 frames in
     CI beside two CPU hogs); without them the frame is deskewed with the last motion. So a frame waits
-    until a sample at or after its last point's time (less :data:`COVER_SLACK`) has been received,
+    until a sample at or after its last point's time has been received (5 ms later at 200 Hz),
     at most ``[lio] max_imu_wait`` past the frame's receive time (``cloud.recv``, on ``app.clock``).
     Frame and IMU stamps are both the sensor's time mapped by the decoder's one clock mapping per time
     base, so comparing them compares sensor times, not arrival order.
@@ -252,15 +254,15 @@ class ImuHold:
         self.arrived.set()
 
     def needed_until(self, cloud: PointCloud) -> Optional[float]:
-        """The stamp a sample must reach to cover ``cloud`` (its last point's time, less the slack),
-        or None when the IMU has been quiet for :data:`IMU_QUIET` before the frame was received."""
+        """The stamp a sample must reach to cover ``cloud`` (its last point's time), or None when
+        the IMU has been quiet for :data:`IMU_QUIET` before the frame was received."""
         end = float(cloud.stamp) + (float(np.max(cloud.time_offsets)) if len(cloud.time_offsets) else 0.0)
         newest = next((float(m.stamp) for m in reversed(self.held) if m.recv <= cloud.recv), None)
         if newest is None and self.last_given is not None and self.last_given[0] <= cloud.recv:
             newest = self.last_given[1]
         if newest is None or end - newest > IMU_QUIET:
             return None
-        return end - COVER_SLACK
+        return end
 
     def covered(self, need: float, deadline: float) -> bool:
         """Whether a sample received by ``deadline`` reaches ``need``."""
