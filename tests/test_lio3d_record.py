@@ -50,15 +50,14 @@ def test_scout_record_of_the_mid360_twin_replays_through_lio(tmp_path: Path) -> 
     assert s["recording"]["complete"], s["recording"]
     lio = s["lio"]
     # 6 s at 10 Hz, less the twin's start-up, the first second (the still start) and the frames still
-    # open at the end (27 of a 5 s recording seen); deskewed with the IMU, a few with the last motion's
-    # rate instead: on a loaded host the live loop can read a frame's closing point packet before the
-    # IMU packets of its last 10 ms (two sockets), and the recording keeps that order (1 of 27 and 3
-    # of 37 frames seen; 15 of 50 under CI beside two CPU hogs). How many is a property of the live
-    # recording's timing, not of the replay: here every frame is deskewed one way or the other, and
-    # the IMU path is taken (the lio task does not yet wait for the IMU to cover a frame, as the 2D
-    # pipeline does with [deskew] max_imu_gap)
+    # open at the end (27 of a 5 s recording seen). Every frame is deskewed by the IMU: on a loaded
+    # host the live loop can read a frame's closing point packet before the IMU packets of its last
+    # 10 ms (two sockets), and the recording keeps that order (15 of 50 frames in CI beside two CPU
+    # hogs), but the task waits up to [lio] max_imu_wait past the frame's receive time for them. Only
+    # the last frame, flushed at the end of the recording, may end past the IMU recorded.
     assert lio["frames"] >= 20 and lio["skipped"] == 0, lio
-    assert lio["deskew_imu"] >= 1 and lio["deskew_imu"] + lio["deskew_cv"] == lio["frames"], lio
+    assert lio["deskew_imu"] + lio["deskew_cv"] == lio["frames"] and lio["deskew_cv"] <= 1, lio
+    assert lio["imu_timeouts"] == lio["deskew_cv"], lio
     folder = Path(lio["session"])
     assert {"cloud.pcd", "trajectory.tum", "map.pgm", "map.yaml", "session.json"} <= {f.name for f in folder.iterdir()}
     st, P = read_tum3d(folder / "trajectory.tum")
