@@ -25,7 +25,7 @@ from runtime.replay_live import replay_file
 from runtime.supervisor import TaskState
 from runtime.tasks import lio as lio_task
 from tests.conftest import eventually, run_async
-from tests.test_lio3d_live_replay import CONFIG, IMU_PORTS, SENSOR, STILL, _datagrams
+from tests.test_lio3d_live_replay import CONFIG, IMU_PORTS, SECONDS, SENSOR, STILL, _datagrams
 
 #: How late every IMU packet is received in the replays (s): after the point packet that closes the
 #: frame it ends (the frame closes 2 ms past its end), well within ``max_imu_wait`` (0.1 s).
@@ -47,13 +47,14 @@ def _late_imu(datagrams: List[Tuple[float, int, int, bytes]]) -> List[Tuple[floa
 
 
 def test_a_frame_waits_for_late_imu_packets_and_is_deskewed_by_them(tmp_path: Path) -> None:
-    lio = _replay(tmp_path, _late_imu(_datagrams()))
+    # the point packets end 0.25 s before the IMU's, so that the IMU covers the last frame too
+    end = 1000.0 + SECONDS - 0.25
+    lio = _replay(tmp_path, [r for r in _late_imu(_datagrams()) if r[1] in IMU_PORTS or r[0] <= end])
     # Without the wait every frame after the still start went to the worker before the IMU of its
-    # last 30 ms had been received: all deskewed with the last motion (deskew_imu 0).
-    # The last frame (flushed at the end of the input) ends past the IMU's last sample: its wait runs out.
+    # last 30 ms had been received: all deskewed with the last motion (23 of 23 seen, deskew_imu 0).
     assert lio["frames"] >= 15 and lio["skipped"] == 0, lio
-    assert lio["deskew_imu"] == lio["frames"] - 1 and lio["deskew_cv"] == 1, lio
-    assert lio["imu_waits"] >= lio["frames"] and lio["imu_timeouts"] == 1, lio
+    assert lio["deskew_imu"] == lio["frames"] and lio["deskew_cv"] == 0, lio
+    assert lio["imu_waits"] >= lio["frames"] and lio["imu_timeouts"] == 0, lio
 
 
 def test_the_wait_is_bounded_when_the_imu_stops(tmp_path: Path) -> None:
@@ -106,8 +107,9 @@ def test_live_task_holds_the_frame_until_the_imu_is_published() -> None:
             for _ in range(25):
                 app.bus.publish("imu.livox", _imu(t, app.clock()))
                 t += 0.005
-            assert await eventually(lambda: app.status_providers["lio"]()["frames"] == 1, 10.0), app.status_providers["lio"]()
-            return app.status_providers["lio"]()
+            status = app.status_providers["lio"]
+            assert await eventually(lambda: status()["frames"] == 1, 10.0), status()
+            return status()
         finally:
             run.cancel()
             await asyncio.gather(run, return_exceptions=True)

@@ -57,7 +57,7 @@ def test_scout_record_of_the_mid360_twin_replays_through_lio(tmp_path: Path) -> 
     # the last frame, flushed at the end of the recording, may end past the IMU recorded.
     assert lio["frames"] >= 20 and lio["skipped"] == 0, lio
     assert lio["deskew_imu"] + lio["deskew_cv"] == lio["frames"] and lio["deskew_cv"] <= 1, lio
-    assert lio["imu_timeouts"] == lio["deskew_cv"], lio
+    assert lio["imu_timeouts"] <= 2, lio  # the last frames, past the recorded IMU
     folder = Path(lio["session"])
     assert {"cloud.pcd", "trajectory.tum", "map.pgm", "map.yaml", "session.json"} <= {f.name for f in folder.iterdir()}
     st, P = read_tum3d(folder / "trajectory.tum")

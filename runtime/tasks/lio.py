@@ -296,7 +296,8 @@ class LioTask:
         self.clock = clock
         self.snap: Dict[str, Any] = {"frames": 0}
         #: the loop side's counters: frames replaced latest-wins, frames that waited for the IMU, and
-        #: those whose wait ran out (deskewed with the last motion)
+        #: those whose wait ran out (deskewed with the last motion, unless the samples in hand reach
+        #: within COVER_SLACK of the frame's end)
         self.counters: Dict[str, int] = {"skipped": 0, "imu_waits": 0, "imu_timeouts": 0}
         self.session = ""
         #: True from taking a cloud until its result is published (the replay waits on it).
@@ -404,8 +405,8 @@ def build(app: "App") -> List[TaskSpec]:
 
     async def shutdown() -> None:
         try:
-            task.session = await asyncio.get_running_loop().run_in_executor(task.pool, task.save_fn,
-                                                                            app.cfg.mapping.maps_dir, dict(task.counters))
+            task.session = await asyncio.get_running_loop().run_in_executor(
+                task.pool, task.save_fn, app.cfg.mapping.maps_dir, dict(task.counters))
             if task.session:
                 log.info("3D session saved in %s", task.session)
         except atomic.MapSaveError as e:
