@@ -41,6 +41,8 @@ from dataclasses import dataclass, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from algos import correlative, se2
 from algos.icp import IcpParams, IcpResult, Matcher
@@ -71,6 +73,9 @@ class LoopParams:
     loop_submap_nodes: int
     loop_min_score: float
     loop_max_sigma_xy: float
+    #: a match whose scan fits ``loop_ambiguity_xy``..2x that away nearly as well is a slide (ambiguity; 0 = off)
+    loop_max_ambiguity: float
+    loop_ambiguity_xy: float
     loop_sigma_xy: float
     loop_sigma_yaw: float
     loop_free_xy: float
@@ -78,6 +83,8 @@ class LoopParams:
     loop_agree_xy: float
     loop_agree_yaw: float
     loop_pending_nodes: int
+    #: a match whose correction is beyond the drift expected between its nodes (χ², see graph_distance) is wrong
+    loop_max_chi2: float
     drift_xy_per_m: float
     drift_yaw_per_m: float
     correlative_min_score: float
@@ -273,7 +280,43 @@ class LoopCloser:
         ev = np.linalg.eigvalsh(0.5 * (res.covariance[:2, :2] + res.covariance[:2, :2].T))
         if not np.all(np.isfinite(ev)) or math.sqrt(max(float(ev[-1]), 0.0)) > prm.loop_max_sigma_xy:
             return res, "covariance"
+        if prm.loop_max_ambiguity > 0 and self.ambiguity(ref_pts, q, res.pose) >= prm.loop_max_ambiguity:
+            return res, "ambiguous"
         return res, ""
+
+    def ambiguity(self, ref_pts: np.ndarray, q: np.ndarray, pose: np.ndarray) -> float:
+        """How well the scan ``q`` also fits the submap ``ref_pts`` elsewhere: the best correlative
+        score (``search_resolution`` cells) among translations ``loop_ambiguity_xy`` to twice that away
+        from ``pose`` (at its yaw and one step either side), over the best within one cell of it.
+
+        Why: ICP and the score see only the neighbourhood of the answer. In a corridor, or along a
+        row of like doors, the scan fits as well a metre further on; such a match says where we are
+        across the corridor but not along it, and its covariance (from the point-to-line fit, which
+        the doors make look well posed) does not show it. A distinct second peak nearly as high is
+        what a slide looks like (the peak-distinctness test of Olson 2009 / Cartographer's
+        branch-and-bound candidates). Near 1: ambiguous; a unique match is well below."""
+        prm = self.params
+        res, far = prm.search.resolution, prm.loop_ambiguity_xy
+        n = int(math.ceil(2.0 * far / res))
+        grid = correlative.ScoreGrid(ref_pts, res, 2.0 * far + 1.0, 0)
+        if q.shape[0] > prm.search.max_points:
+            q = q[:: -(-q.shape[0] // prm.search.max_points)]
+        off = np.arange(-n, n + 1)
+        di, dj = (a.reshape(-1) for a in np.meshgrid(off, off, indexing="ij"))
+        d = np.hypot(di, dj) * res
+        rmax = float(np.max(np.hypot(q[:, 0], q[:, 1]))) or 1.0
+        h, w = grid.fine.shape
+        best = np.zeros(d.size)
+        for dth in (-res / rmax, 0.0, res / rmax):
+            c, s = math.cos(pose[2] + dth), math.sin(pose[2] + dth)
+            pts = np.column_stack([c * q[:, 0] - s * q[:, 1] + pose[0], s * q[:, 0] + c * q[:, 1] + pose[1]])
+            ci, cj = grid.cells(pts)
+            i = np.clip(ci[None, :] + di[:, None], 0, h - 1)
+            j = np.clip(cj[None, :] + dj[:, None], 0, w - 1)
+            np.maximum(best, grid.fine[i, j].mean(axis=1), out=best)
+        here = float(best[d <= 1.5 * res].max())
+        ring = (d >= far) & (d <= 2.0 * far)
+        return float(best[ring].max()) / here if here > 0 else math.inf
 
     def _detect(self, j: int) -> None:
         prm = self.params
@@ -306,6 +349,11 @@ class LoopCloser:
         z = res.pose
         info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
         delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
+        if prm.loop_max_chi2 > 0:
+            near = gate_information(info, self.graph_distance(k, j), prm.drift_xy_per_m, prm.drift_yaw_per_m)
+            if float(delta @ near @ delta) > prm.loop_max_chi2:
+                self._reject("drift")
+                return False
         cand = _Pending(k, j, z, info, delta, j, wide=wide is not None)
         small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
         partner = next((p for p in self.pending if p.node_j != j and self._agree(p, cand)), None)
@@ -353,6 +401,33 @@ class LoopCloser:
             return None
         k = int(old[m])
         return k, se2.between(X[k], there)
+
+    def graph_distance(self, i: int, j: int) -> float:
+        """The travel whose drift the graph's estimate of nodes ``i`` and ``j`` can still carry: the
+        shortest path between them, an odometry edge counting its length and a loop edge that the
+        estimate satisfies (``χ²`` by its own information within ``loop_max_chi2``) counting ``loop_sigma_xy /
+        drift_xy_per_m`` (the travel whose drift equals a loop's own uncertainty).
+
+        Why not the travel along the chain: once loops tie the graph, two places a long walk apart
+        may be known relative to each other to centimetres, and a match that moves one by metres is
+        a wrong match (a slide along a corridor), not drift. A loop accepted since the last solve
+        (not yet satisfied) does not shorten anything: the estimate does not reflect it yet."""
+        prm = self.params
+        g = self.graph
+        n = len(g.poses)
+        ei, ej = np.array(g.ei, dtype=np.int64), np.array(g.ej, dtype=np.int64)
+        travel = np.array([nd.travel for nd in self.nodes])
+        w = np.abs(travel[ej] - travel[ei]) + 1e-6
+        loop = np.array(g.ekind) == LOOP
+        if np.any(loop):
+            li = np.flatnonzero(loop)
+            e = PoseGraph.residuals(g.pose_array(), ei[li], ej[li], np.array(g.ez)[li].reshape(-1, 3))
+            c2 = np.einsum("ei,eij,ej->e", e, np.array(g.eo)[li].reshape(-1, 3, 3), e)
+            w[li] = np.where(c2 <= prm.loop_max_chi2, prm.loop_sigma_xy / prm.drift_xy_per_m, np.inf)
+        keep = np.isfinite(w)
+        m = coo_matrix((w[keep], (ei[keep], ej[keep])), shape=(n, n)).tocsr()
+        d = float(dijkstra(m, directed=False, indices=i, limit=abs(travel[j] - travel[i]) + 1.0)[j])
+        return d if math.isfinite(d) else abs(float(travel[j] - travel[i]))
 
     def _agree(self, a: _Pending, b: _Pending) -> bool:
         """Two matches imply the same correction (compared at ``b``'s node, moved along the chain)."""

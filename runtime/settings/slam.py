@@ -33,6 +33,8 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_submap_nodes: Annotated[int, doc("a candidate's submap: it and this many chain neighbours each side", ge=0)] = 3
     loop_min_score: Annotated[float, doc("a loop match explains at least this fraction of its points", ge=0, le=1)] = 0.35
     loop_max_sigma_xy: Annotated[float, doc("a loop match's largest translation sigma is at most this", "m", gt=0)] = 0.1
+    loop_max_ambiguity: Annotated[float, doc("a loop match is rejected when the scan fits elsewhere (loop_ambiguity_xy..2x away) at least this share of its score (0 = off)", ge=0)] = 0.0
+    loop_ambiguity_xy: Annotated[float, doc("... elsewhere: at least this far from the match", "m", gt=0)] = 0.5
     loop_sigma_xy: Annotated[float, doc("loop edge: translation sigma floor (added to the match's)", "m", gt=0)] = 0.03
     loop_sigma_yaw: Annotated[float, doc("loop edge: yaw sigma floor", "rad", gt=0)] = 0.01
     loop_free_xy: Annotated[float, doc("a loop whose correction is below this is accepted alone", "m", ge=0)] = 0.25
@@ -40,6 +42,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_agree_xy: Annotated[float, doc("a larger correction needs a second match agreeing within this", "m", gt=0)] = 0.2
     loop_agree_yaw: Annotated[float, doc("... and this", "rad", gt=0)] = 0.03
     loop_pending_nodes: Annotated[int, doc("a match waits this many nodes for its partner", ge=1)] = 12
+    loop_max_chi2: Annotated[float, doc("a loop's correction is at most this chi2 against the drift_*_per_m expected between its nodes through the graph (0 = off: the odometry's drift is not known to follow that law, e.g. laser only)", ge=0)] = 0.0
     drift_xy_per_m: Annotated[float, doc("expected odometry drift per metre (the kernel's gate)", gt=0)] = 0.03
     drift_yaw_per_m: Annotated[float, doc("expected yaw drift per metre (the kernel's gate)", "rad", gt=0)] = 0.005
     correlative_min_score: Annotated[float, doc("the correlative search's best must score at least this", ge=0, le=1)] = 0.4
