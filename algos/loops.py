@@ -17,6 +17,15 @@ odometry edge between consecutive nodes, and looks for loops:
   nearby newer node implies the same correction (two independent matches agreeing on a drift is
   what a false match in a repetitive corridor rarely does). Counted: tried / accepted / rejected
   (with the reason).
+* **Drift gate** (``loop_max_chi2`` > 0; for an odometry whose drift follows ``drift_*_per_m``, as
+  wheel odometry with the laser does). Two matches agreeing is not enough: consecutive nodes see
+  the same corridor through overlapping submaps and slide the same way (fr079: two matches 3 m
+  along a corridor, after the loop had been closed right a few nodes before), and a look-alike
+  wing fools a match and its follow-up alike (the hospital: 26 m). So every match's correction
+  is judged, as ``χ²``, against the match's covariance plus the drift expected over the distance
+  between its nodes *through the graph* (:meth:`LoopCloser.graph_distance`: loops the estimate
+  already satisfies make two places a long walk apart close). Off by default: a laser-only front
+  end's errors are jumps at fast turns, not drift per metre, and loops are what corrects them.
 * **Wide search** (``loop_global_every`` > 0), for drift beyond the local window (metres after a
   long walk, as on the hospital log): at every k-th node whose local search found nothing, older
   nodes out to ``loop_global_max_radius`` (the same radius law, a larger cap), in turns, are asked
@@ -73,9 +82,6 @@ class LoopParams:
     loop_submap_nodes: int
     loop_min_score: float
     loop_max_sigma_xy: float
-    #: a match whose scan fits ``loop_ambiguity_xy``..2x that away nearly as well is a slide (ambiguity; 0 = off)
-    loop_max_ambiguity: float
-    loop_ambiguity_xy: float
     loop_sigma_xy: float
     loop_sigma_yaw: float
     loop_free_xy: float
@@ -280,43 +286,7 @@ class LoopCloser:
         ev = np.linalg.eigvalsh(0.5 * (res.covariance[:2, :2] + res.covariance[:2, :2].T))
         if not np.all(np.isfinite(ev)) or math.sqrt(max(float(ev[-1]), 0.0)) > prm.loop_max_sigma_xy:
             return res, "covariance"
-        if prm.loop_max_ambiguity > 0 and self.ambiguity(ref_pts, q, res.pose) >= prm.loop_max_ambiguity:
-            return res, "ambiguous"
         return res, ""
-
-    def ambiguity(self, ref_pts: np.ndarray, q: np.ndarray, pose: np.ndarray) -> float:
-        """How well the scan ``q`` also fits the submap ``ref_pts`` elsewhere: the best correlative
-        score (``search_resolution`` cells) among translations ``loop_ambiguity_xy`` to twice that away
-        from ``pose`` (at its yaw and one step either side), over the best within one cell of it.
-
-        Why: ICP and the score see only the neighbourhood of the answer. In a corridor, or along a
-        row of like doors, the scan fits as well a metre further on; such a match says where we are
-        across the corridor but not along it, and its covariance (from the point-to-line fit, which
-        the doors make look well posed) does not show it. A distinct second peak nearly as high is
-        what a slide looks like (the peak-distinctness test of Olson 2009 / Cartographer's
-        branch-and-bound candidates). Near 1: ambiguous; a unique match is well below."""
-        prm = self.params
-        res, far = prm.search.resolution, prm.loop_ambiguity_xy
-        n = int(math.ceil(2.0 * far / res))
-        grid = correlative.ScoreGrid(ref_pts, res, 2.0 * far + 1.0, 0)
-        if q.shape[0] > prm.search.max_points:
-            q = q[:: -(-q.shape[0] // prm.search.max_points)]
-        off = np.arange(-n, n + 1)
-        di, dj = (a.reshape(-1) for a in np.meshgrid(off, off, indexing="ij"))
-        d = np.hypot(di, dj) * res
-        rmax = float(np.max(np.hypot(q[:, 0], q[:, 1]))) or 1.0
-        h, w = grid.fine.shape
-        best = np.zeros(d.size)
-        for dth in (-res / rmax, 0.0, res / rmax):
-            c, s = math.cos(pose[2] + dth), math.sin(pose[2] + dth)
-            pts = np.column_stack([c * q[:, 0] - s * q[:, 1] + pose[0], s * q[:, 0] + c * q[:, 1] + pose[1]])
-            ci, cj = grid.cells(pts)
-            i = np.clip(ci[None, :] + di[:, None], 0, h - 1)
-            j = np.clip(cj[None, :] + dj[:, None], 0, w - 1)
-            np.maximum(best, grid.fine[i, j].mean(axis=1), out=best)
-        here = float(best[d <= 1.5 * res].max())
-        ring = (d >= far) & (d <= 2.0 * far)
-        return float(best[ring].max()) / here if here > 0 else math.inf
 
     def _detect(self, j: int) -> None:
         prm = self.params

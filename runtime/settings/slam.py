@@ -33,8 +33,6 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_submap_nodes: Annotated[int, doc("a candidate's submap: it and this many chain neighbours each side", ge=0)] = 3
     loop_min_score: Annotated[float, doc("a loop match explains at least this fraction of its points", ge=0, le=1)] = 0.35
     loop_max_sigma_xy: Annotated[float, doc("a loop match's largest translation sigma is at most this", "m", gt=0)] = 0.1
-    loop_max_ambiguity: Annotated[float, doc("a loop match is rejected when the scan fits elsewhere (loop_ambiguity_xy..2x away) at least this share of its score (0 = off)", ge=0)] = 0.0
-    loop_ambiguity_xy: Annotated[float, doc("... elsewhere: at least this far from the match", "m", gt=0)] = 0.5
     loop_sigma_xy: Annotated[float, doc("loop edge: translation sigma floor (added to the match's)", "m", gt=0)] = 0.03
     loop_sigma_yaw: Annotated[float, doc("loop edge: yaw sigma floor", "rad", gt=0)] = 0.01
     loop_free_xy: Annotated[float, doc("a loop whose correction is below this is accepted alone", "m", ge=0)] = 0.25
