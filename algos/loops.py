@@ -17,6 +17,15 @@ odometry edge between consecutive nodes, and looks for loops:
   nearby newer node implies the same correction (two independent matches agreeing on a drift is
   what a false match in a repetitive corridor rarely does). Counted: tried / accepted / rejected
   (with the reason).
+* **Drift gate** (``loop_max_chi2`` > 0; for an odometry whose drift follows ``drift_*_per_m``, as
+  wheel odometry with the laser does). Two matches agreeing is not enough: consecutive nodes see
+  the same corridor through overlapping submaps and slide the same way (fr079: two matches 3 m
+  along a corridor, after the loop had been closed right a few nodes before), and a look-alike
+  wing fools a match and its follow-up alike (the hospital: 26 m). So every match's correction
+  is judged, as ``χ²``, against the match's covariance plus the drift expected over the distance
+  between its nodes *through the graph* (:meth:`LoopCloser.graph_distance`: loops the estimate
+  already satisfies make two places a long walk apart close). Off by default: a laser-only front
+  end's errors are jumps at fast turns, not drift per metre, and loops are what corrects them.
 * **Wide search** (``loop_global_every`` > 0), for drift beyond the local window (metres after a
   long walk, as on the hospital log): at every k-th node whose local search found nothing, older
   nodes out to ``loop_global_max_radius`` (the same radius law, a larger cap), in turns, are asked
@@ -41,6 +50,8 @@ from dataclasses import dataclass, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from algos import correlative, se2
 from algos.icp import IcpParams, IcpResult, Matcher
@@ -78,6 +89,8 @@ class LoopParams:
     loop_agree_xy: float
     loop_agree_yaw: float
     loop_pending_nodes: int
+    #: a match whose correction is beyond the drift expected between its nodes (χ², see graph_distance) is wrong
+    loop_max_chi2: float
     drift_xy_per_m: float
     drift_yaw_per_m: float
     correlative_min_score: float
@@ -306,6 +319,11 @@ class LoopCloser:
         z = res.pose
         info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
         delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
+        if prm.loop_max_chi2 > 0:
+            near = gate_information(info, self.graph_distance(k, j), prm.drift_xy_per_m, prm.drift_yaw_per_m)
+            if float(delta @ near @ delta) > prm.loop_max_chi2:
+                self._reject("drift")
+                return False
         cand = _Pending(k, j, z, info, delta, j, wide=wide is not None)
         small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
         partner = next((p for p in self.pending if p.node_j != j and self._agree(p, cand)), None)
@@ -353,6 +371,33 @@ class LoopCloser:
             return None
         k = int(old[m])
         return k, se2.between(X[k], there)
+
+    def graph_distance(self, i: int, j: int) -> float:
+        """The travel whose drift the graph's estimate of nodes ``i`` and ``j`` can still carry: the
+        shortest path between them, an odometry edge counting its length and a loop edge that the
+        estimate satisfies (``χ²`` by its own information within ``loop_max_chi2``) counting ``loop_sigma_xy /
+        drift_xy_per_m`` (the travel whose drift equals a loop's own uncertainty).
+
+        Why not the travel along the chain: once loops tie the graph, two places a long walk apart
+        may be known relative to each other to centimetres, and a match that moves one by metres is
+        a wrong match (a slide along a corridor), not drift. A loop accepted since the last solve
+        (not yet satisfied) does not shorten anything: the estimate does not reflect it yet."""
+        prm = self.params
+        g = self.graph
+        n = len(g.poses)
+        ei, ej = np.array(g.ei, dtype=np.int64), np.array(g.ej, dtype=np.int64)
+        travel = np.array([nd.travel for nd in self.nodes])
+        w = np.abs(travel[ej] - travel[ei]) + 1e-6
+        loop = np.array(g.ekind) == LOOP
+        if np.any(loop):
+            li = np.flatnonzero(loop)
+            e = PoseGraph.residuals(g.pose_array(), ei[li], ej[li], np.array(g.ez)[li].reshape(-1, 3))
+            c2 = np.einsum("ei,eij,ej->e", e, np.array(g.eo)[li].reshape(-1, 3, 3), e)
+            w[li] = np.where(c2 <= prm.loop_max_chi2, prm.loop_sigma_xy / prm.drift_xy_per_m, np.inf)
+        keep = np.isfinite(w)
+        m = coo_matrix((w[keep], (ei[keep], ej[keep])), shape=(n, n)).tocsr()
+        d = float(dijkstra(m, directed=False, indices=i, limit=abs(travel[j] - travel[i]) + 1.0)[j])
+        return d if math.isfinite(d) else abs(float(travel[j] - travel[i]))
 
     def _agree(self, a: _Pending, b: _Pending) -> bool:
         """Two matches imply the same correction (compared at ``b``'s node, moved along the chain)."""

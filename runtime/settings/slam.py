@@ -40,6 +40,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_agree_xy: Annotated[float, doc("a larger correction needs a second match agreeing within this", "m", gt=0)] = 0.2
     loop_agree_yaw: Annotated[float, doc("... and this", "rad", gt=0)] = 0.03
     loop_pending_nodes: Annotated[int, doc("a match waits this many nodes for its partner", ge=1)] = 12
+    loop_max_chi2: Annotated[float, doc("a loop's correction is at most this chi2 against the drift_*_per_m expected between its nodes through the graph (0 = off: the odometry's drift is not known to follow that law, e.g. laser only)", ge=0)] = 0.0
     drift_xy_per_m: Annotated[float, doc("expected odometry drift per metre (the kernel's gate)", gt=0)] = 0.03
     drift_yaw_per_m: Annotated[float, doc("expected yaw drift per metre (the kernel's gate)", "rad", gt=0)] = 0.005
     correlative_min_score: Annotated[float, doc("the correlative search's best must score at least this", ge=0, le=1)] = 0.4
