@@ -180,12 +180,19 @@ class LoopCloser:
         if self._dirty and self._since_opt >= prm.optimize_every:
             self.optimize(prm.graph.max_iterations, prm.optimize_max_seconds)
 
+    def forget_points(self, k: int) -> None:
+        """Node ``k`` keeps only its pose (the caller bounds memory: its place is covered by an
+        older node, or a cap): no candidate and no submap part from now on."""
+        self.nodes[k].points = np.zeros((0, 2), dtype=np.float32)  # not a view: the buffer goes
+        self.nodes[k].table = None
+
     # -- loops -------------------------------------------------------------------------------------
     def _older(self, j: int) -> Tuple[np.ndarray, np.ndarray]:
         """The nodes at least ``loop_min_travel`` older than node ``j`` (indices), and the travel
         from each of them to ``j``."""
         travel = self.nodes[j].travel - np.array([n.travel for n in self.nodes[:j]])
-        old = np.flatnonzero(travel >= self.params.loop_min_travel)
+        kept = np.array([n.points.shape[0] > 0 for n in self.nodes[:j]], dtype=bool)  # not forgotten
+        old = np.flatnonzero((travel >= self.params.loop_min_travel) & kept)
         return old, travel[old]
 
     def _older_nodes(self, j: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -230,6 +237,8 @@ class LoopCloser:
         X = self.graph.poses
         tables = []
         for m in range(lo, hi + 1):
+            if not self.nodes[m].points.shape[0]:
+                continue  # forgotten (forget_points)
             t = self._table(self.nodes[m])
             if t.shape[0]:
                 tables.append(transform_table(t, se2.between(X[k], X[m])))

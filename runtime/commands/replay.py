@@ -365,17 +365,15 @@ def _in_frame(P: np.ndarray, frame: str, off: Any) -> np.ndarray:
 def _finish_slam(backend: Any, mapper: Any, cfg: ScoutConfig) -> Dict[str, Any]:
     """The back end's final solve and, with mapping on, the grid rebuilt from the corrected nodes
     (the map follows the graph); returns its status for session.json."""
-    from runtime.tasks.mapping.rebuild import rebuild
-
     t0 = time.perf_counter()
     backend.finish()
     out = dict(backend.status())
     out["final_solve_s"] = round(time.perf_counter() - t0, 4)
     if mapper is not None and backend.closer.graph.loop_count():
         t1 = time.perf_counter()
-        mapper.grid = rebuild(cfg.mapping, backend.node_scans, backend.node_poses())
+        mapper.grid = backend.rebuild_grid(cfg.mapping)
         out["map_rebuild_s"] = round(time.perf_counter() - t1, 4)
-        out["map_rebuilt_from"] = len(backend.node_scans)
+        out["map_rebuilt_from"] = len(backend.kept)
     return out
 
 

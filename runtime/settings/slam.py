@@ -48,6 +48,11 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_global_candidates: Annotated[int, doc("wide search: candidates tried per node (in turns along the trajectory)", ge=1)] = 3
     search_global_resolution: Annotated[float, doc("wide search: correlative grid cell", "m", gt=0)] = 0.25
     search_global_window_xy: Annotated[float, doc("wide search: the correlative window around the old node itself", "m", gt=0)] = 8.0
+    node_cover_xy: Annotated[float, doc("a node within this of an older node (by the graph, loop_min_travel back) keeps only its pose: no scan, no loop points (0 = keep all)", "m", ge=0)] = 0.4
+    node_cover_yaw: Annotated[float, doc("... and within this turn of it", "rad", ge=0)] = 0.35
+    max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~40 KB a node)", ge=0)] = 1000
+    rebuild_min_shift: Annotated[float, doc("live: rebuild the grid after a solve moved a node this far from where the live grid has it", "m", gt=0)] = 0.1
+    rebuild_min_interval: Annotated[float, doc("live: at most one grid rebuild per this much time of the data", "s", ge=0)] = 10.0
     optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10
     optimize_max_seconds: Annotated[float, doc("live: an incremental solve stops after the step that ends past this (0 = no bound; scout replay: none)", "s", ge=0)] = 0.5
     queue_depth: Annotated[int, doc("live: registered scans waiting for the back end's worker (oldest skipped, counted)", ge=1)] = 100

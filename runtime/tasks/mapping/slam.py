@@ -9,16 +9,35 @@ its inputs, and keeps each node's scan so the grid can be rebuilt from the corre
 
 Live (``scout run``, ``scout demo``), the mapping session owns one inside a
 :class:`runtime.tasks.mapping.live_slam.SlamWorker` (a thread, so loop search, solves and the
-rebuild stay off the event loop) and saves :meth:`SlamBackend.snapshot` of it.
+rebuild stay off the event loop) and saves :meth:`SlamBackend.snapshot` of it; after a solve that
+moved the nodes it also hands the session :meth:`SlamBackend.live_map` (the grid rebuilt from the
+corrected nodes and the map->odom correction later scans are inserted with).
+
+**Memory is bounded by the place, not the time** (issue 16): a node keeps its scan (for the rebuild)
+and its points (for the loop search, :meth:`algos.loops.LoopCloser.forget_points`) only while no
+older node covers its place: one at least ``[slam] loop_min_travel`` of travel older (an earlier
+visit) within ``node_cover_xy`` / ``node_cover_yaw`` by the graph. A new node is checked after its
+own loop search (which needs its points once), and every node again after each solve (a closed
+loop moves a revisit onto the first visit). On top, ``max_node_scans`` caps the nodes that keep
+anything, the oldest dropped first. A dropped node keeps its graph pose and edges (the trajectory
+and :meth:`LoopCloser.correct` are unchanged); the rebuild has nothing of its own for it and shows
+its place through the older node's scan (the first visit: a later change of the place, such as a
+moved box, shows only until the next rebuild). Stored per kept node: the scan's ranges (float32,
+the intensities and beam times dropped: 5.8 KB at 1440 beams), the loop points (2.9 KB at 360) and
+their matcher table once built (N x 10 float64: 29 KB at 360).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+import time
 from typing import Any, Dict, List, Optional
 
+import msgspec
 import numpy as np
+from scipy.spatial import cKDTree
 
+from algos import se2
 from algos.correlative import CorrelativeParams
 from algos.loops import LoopCloser, LoopParams
 from algos.posegraph import PoseGraphParams
@@ -60,6 +79,32 @@ class SlamSnapshot:
     status: Dict[str, Any]
 
 
+@dataclass
+class LiveMap:
+    """The live grid rebuilt after a solve (:meth:`SlamBackend.live_map`), for the session to swap in."""
+
+    grid: OccupancyGrid
+    #: map->odom (REP-105) as ``(x, y, yaw)``: the newest node's graph pose composed with the inverse
+    #: of its odometry pose; a later scan's odometry pose composed with it is its place in ``grid``
+    correction: np.ndarray
+    #: the newest node's stamp: scans after it are not in ``grid`` (the session inserts them)
+    stamp: float
+    #: ``(N, 3)`` the graph pose of every node the grid was rebuilt at
+    poses: np.ndarray
+    #: the node scans it was rebuilt from (their number) and how long it took
+    scans: int
+    seconds: float
+
+
+_NO_DATA = np.zeros(0, dtype=np.float32)
+
+
+def _compact(scan: LaserScan) -> LaserScan:
+    """What the rebuild needs of a scan: its ranges and beam geometry (intensities and beam times
+    are two thirds of its bytes)."""
+    return msgspec.structs.replace(scan, intensities=_NO_DATA, time_offsets=_NO_DATA)
+
+
 class SlamBackend:
     """Registered scans in, loop closure and the optimised trajectory out (see the module doc)."""
 
@@ -67,13 +112,129 @@ class SlamBackend:
         self.settings = slam
         self.odometry = odometry
         self.closer = LoopCloser(loop_params(slam, odometry), icp_params(odometry))
-        #: the scan of every node, in node order (for the grid rebuild)
-        self.node_scans: List[LaserScan] = []
+        #: per node, its scan for the grid rebuild; None once dropped (module doc: bounded memory)
+        self.node_scans: List[Optional[LaserScan]] = []
+        #: the nodes that still keep their scan, oldest first
+        self.kept: List[int] = []
+        self.dropped: Dict[str, int] = {"covered": 0, "cap": 0}
+        self._solves_swept = 0
+        # the live grid (live_map): node poses it has, the correction after them, what was handled
+        self._live_poses = np.zeros((0, 3))
+        self._live_correction = np.zeros(3)
+        self._live_stamp = -np.inf
+        self._solves_handled = 0
+        self.rebuilds = 0
+        self.rebuild_s_max = 0.0
 
-    def add(self, reg: RegisteredScan) -> None:
+    def add(self, reg: RegisteredScan) -> bool:
+        """One registered scan; True when it became a node (then memory is bounded again)."""
         pts = scan_to_points(reg.scan, self.odometry.min_range, self.odometry.max_range)
-        if self.closer.add(reg.stamp, reg.pose, pts):
-            self.node_scans.append(reg.scan)
+        if not self.closer.add(reg.stamp, reg.pose, pts):
+            return False
+        j = len(self.node_scans)
+        self.node_scans.append(_compact(reg.scan))
+        self.kept.append(j)
+        solves = self.closer.counters["optimizations"]
+        if solves != self._solves_swept:
+            self._solves_swept = solves
+            self._sweep()
+        elif self._covered(j):
+            self._drop(j, "covered")
+        cap = self.settings.max_node_scans
+        while cap > 0 and len(self.kept) > cap:
+            self._drop(self.kept[0], "cap")
+        return True
+
+    # -- bounded node memory (module doc) ----------------------------------------------------------
+    def _covered(self, j: int) -> bool:
+        """Whether an older kept node (a previous visit) covers node ``j``'s place by the graph."""
+        s = self.settings
+        if s.node_cover_xy <= 0 or len(self.kept) < 2:
+            return False
+        nodes = self.closer.nodes
+        old = np.array(self.kept[:-1])
+        old = old[np.array([nodes[j].travel - nodes[k].travel >= s.loop_min_travel for k in old], dtype=bool)]
+        if old.size == 0:
+            return False
+        X = self.closer.graph.pose_array()
+        d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
+        dyaw = np.abs(se2.wrap(X[old, 2] - X[j, 2]))
+        return bool(np.any((d <= s.node_cover_xy) & (dyaw <= s.node_cover_yaw)))
+
+    def _sweep(self) -> None:
+        """After a solve: drop every kept node whose place an older kept node covers (in age order,
+        so of two visits the first stays)."""
+        s = self.settings
+        if s.node_cover_xy <= 0 or len(self.kept) < 2:
+            return
+        kept = np.array(self.kept)
+        X = self.closer.graph.pose_array()[kept]
+        travel = np.array([self.closer.nodes[k].travel for k in kept])
+        pairs = cKDTree(X[:, :2]).query_pairs(s.node_cover_xy, output_type="ndarray")
+        if pairs.shape[0] == 0:
+            return
+        a, b = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])  # a older
+        ok = (travel[b] - travel[a] >= s.loop_min_travel) & (np.abs(se2.wrap(X[b, 2] - X[a, 2])) <= s.node_cover_yaw)
+        a, b = a[ok], b[ok]
+        gone = np.zeros(kept.size, dtype=bool)
+        for ia, ib in sorted(zip(a.tolist(), b.tolist()), key=lambda p: p[1]):
+            if not gone[ia] and not gone[ib]:
+                gone[ib] = True
+        for k in kept[gone]:
+            self._drop(int(k), "covered")
+
+    def _drop(self, k: int, why: str) -> None:
+        self.node_scans[k] = None
+        self.closer.forget_points(k)
+        self.kept.remove(k)
+        self.dropped[why] += 1
+
+    def kept_scans(self) -> List[LaserScan]:
+        return [self.node_scans[k] for k in self.kept]  # type: ignore[misc]
+
+    def rebuild_grid(self, mapping: MappingSettings, poses: Optional[np.ndarray] = None) -> OccupancyGrid:
+        """The grid from the kept nodes' scans at their graph poses (``poses``: all nodes')."""
+        X = self.node_poses() if poses is None else poses
+        return rebuild(mapping, self.kept_scans(), X[np.array(self.kept, dtype=np.int64)])
+
+    def memory_bytes(self) -> Dict[str, int]:
+        """Bytes held per node: the kept scans' ranges, the loop search's points and tables."""
+        pts = sum(n.points.nbytes + (n.table.nbytes if n.table is not None else 0) for n in self.closer.nodes)
+        return {"node_scans": sum(self.node_scans[k].ranges.nbytes for k in self.kept),  # type: ignore[union-attr]
+                "loop_points": int(pts)}
+
+    # -- the live grid follows the graph -----------------------------------------------------------
+    def correction(self) -> np.ndarray:
+        """map->odom now: the newest node's graph pose composed with its odometry pose's inverse."""
+        if not self.closer.nodes:
+            return np.zeros(3)
+        return se2.compose(self.closer.graph.poses[-1], se2.inverse(self.closer.nodes[-1].odom))
+
+    def live_map(self, mapping: MappingSettings) -> Optional[LiveMap]:
+        """After a solve that moved a node at least ``rebuild_min_shift`` from where the live grid
+        has it, at most once per ``rebuild_min_interval`` of data time: the grid rebuilt from the
+        kept nodes (cost: at most ``max_node_scans`` scan integrations, on the caller's thread)."""
+        s = self.settings
+        solves = self.closer.counters["optimizations"]
+        if solves == self._solves_handled or not self.closer.graph.loop_count():
+            return None
+        stamp = self.closer.nodes[-1].stamp
+        if stamp - self._live_stamp < s.rebuild_min_interval:
+            return None  # later (the solve stays unhandled)
+        self._solves_handled = solves
+        X = self.node_poses()
+        n = self._live_poses.shape[0]
+        odo = np.array([nd.odom for nd in self.closer.nodes[n:]]).reshape(-1, 3)
+        live = np.vstack([self._live_poses, se2.compose(self._live_correction, odo)])
+        if float(np.max(np.hypot(X[:, 0] - live[:, 0], X[:, 1] - live[:, 1]))) < s.rebuild_min_shift:
+            return None
+        t0 = time.perf_counter()
+        grid = self.rebuild_grid(mapping, X)
+        dt = time.perf_counter() - t0
+        self._live_poses, self._live_correction, self._live_stamp = X, self.correction(), stamp
+        self.rebuilds += 1
+        self.rebuild_s_max = max(self.rebuild_s_max, dt)
+        return LiveMap(grid, self._live_correction.copy(), stamp, X, len(self.kept), dt)
 
     def finish(self) -> None:
         self.closer.finish()
@@ -86,7 +247,12 @@ class SlamBackend:
         return self.closer.node_poses()
 
     def status(self) -> Dict[str, Any]:
-        return self.closer.status()
+        out = self.closer.status()
+        out["memory"] = dict(self.memory_bytes(), kept_nodes=len(self.kept), dropped=dict(self.dropped))
+        out["live_rebuilds"] = self.rebuilds
+        out["live_rebuild_s_max"] = round(self.rebuild_s_max, 4)
+        out["correction"] = [round(float(v), 4) for v in self.correction()]
+        return out
 
     def snapshot(self, odometry: np.ndarray, mapping: MappingSettings) -> SlamSnapshot:
         """The final solve (``final_iterations``, as at the end of a replay), ``odometry`` (the
@@ -97,6 +263,6 @@ class SlamBackend:
         out = traj.copy()
         out[:, 1:] = self.closer.correct(traj[:, 0], traj[:, 1:])
         grid = None
-        if self.closer.graph.loop_count() and self.node_scans:
-            grid = rebuild(mapping, self.node_scans, self.node_poses())
+        if self.closer.graph.loop_count() and self.kept:
+            grid = self.rebuild_grid(mapping)
         return SlamSnapshot(out, grid, self.status())
