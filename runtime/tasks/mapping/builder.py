@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Dict, Optional, Tuple
 
 import numpy as np
 
+from algos import se2
 from algos.grid import GridParams, OccupancyGrid
 from algos.scan_pose import RotationGate
 from drivers.formats.foxglove_schemas import SessionExtras
@@ -111,6 +112,17 @@ class MapBuilder:
         #: The pose of the last scan handed to integration (for the throttle).
         self.last_integrated: Optional[Pose] = None
         self.scans = ScanHistory()
+        #: map->odom (REP-105) ``(x, y, yaw)`` once the SLAM back end has corrected the grid (the
+        #: grid rebuilt from its nodes): a scan goes into the grid at :meth:`placed` of its pose
+        self.map_odom: Optional[np.ndarray] = None
+
+    def placed(self, pose: Pose) -> Pose:
+        """Where a scan at odometry ``pose`` goes into the grid: ``pose`` itself, or composed with
+        ``map_odom`` after the grid was rebuilt from the graph's corrected nodes."""
+        if self.map_odom is None:
+            return pose
+        x, y, yaw = se2.compose(self.map_odom, pose)
+        return float(x), float(y), float(yaw)
 
     def accept(self, reg: RegisteredScan) -> Optional[Pose]:
         """Record ``reg``'s pose in the trajectory; the pose to integrate its scan at, or None when
@@ -144,6 +156,7 @@ class MapBuilder:
         self.trajectory.clear()
         self.last_integrated = None
         self.scans.clear()
+        self.map_odom = None
 
     def extras(self) -> SessionExtras:
         """What session.mcap gets besides the map and the path: the kept scans."""
@@ -159,7 +172,7 @@ class OfflineMapper(MapBuilder):
         pose = self.accept(reg)
         if pose is None:
             return False
-        done = integrate(self.grid, reg.scan, pose)
+        done = integrate(self.grid, reg.scan, self.placed(pose))
         return done is not None and not isinstance(done, tuple)
 
     def save(self, folder: Any, meta: Optional[Dict[str, Any]] = None) -> mapsave.SaveResult:

@@ -14,6 +14,9 @@ through the same queue, in order after the scans submitted before them, and are 
 
 Everything that touches the backend runs on the worker thread, so it needs no lock; the loop reads
 only :meth:`status` (a copy the worker refreshes after each node and job) and the counters.
+``after_node(backend)`` runs there too after every scan that became a node: the mapping session
+asks it for the live grid rebuilt after a solve (:meth:`SlamBackend.live_map`) and hands that to
+the loop itself.
 """
 
 from __future__ import annotations
@@ -42,8 +45,10 @@ class _Job:
 class SlamWorker:
     """A bounded, latest-wins queue of registered scans in front of a back end on its own thread."""
 
-    def __init__(self, make_backend: Callable[[], SlamBackend], depth: int, name: str = "scout-slam") -> None:
+    def __init__(self, make_backend: Callable[[], SlamBackend], depth: int, name: str = "scout-slam",
+                 after_node: Optional[Callable[[SlamBackend], None]] = None) -> None:
         self._make = make_backend
+        self.after_node = after_node
         self.backend = make_backend()
         self.depth = max(1, int(depth))
         self.name = name
@@ -156,6 +161,8 @@ class SlamWorker:
         t0 = time.perf_counter()
         try:
             node = self.backend.add(reg)
+            if node and self.after_node is not None:
+                self.after_node(self.backend)
         except Exception as e:  # noqa: BLE001 - a bad scan must not end the back end; said in status
             node = False
             self._error(e)

@@ -15,6 +15,10 @@ With ``[slam] enabled`` every registered scan of a session also goes to the SLAM
 own thread (:class:`runtime.tasks.mapping.live_slam.SlamWorker`: loop search, solves and the grid
 rebuild off the loop); a save then writes the optimised trajectory and the map rebuilt from the
 corrected nodes, with the odometry's trajectory beside them as ``odometry.tum`` (as ``scout replay``).
+The live grid follows the graph too: after a solve that moved the nodes the SLAM worker rebuilds the
+grid from them on its thread (:meth:`SlamBackend.live_map`, bounded there) and the loop swaps it in
+(:meth:`MappingSession.follow`); scans accepted after its newest node are inserted again at
+corrected poses, and every later scan at its odometry pose composed with the correction (map->odom).
 
 All times are ``app.clock()`` (see :class:`runtime.app.App`), so a replay behaves as the live run did.
 """
@@ -42,7 +46,7 @@ from runtime.tasks.mapping import status as status_mod
 from runtime.tasks.mapping.builder import MapBuilder, Pose, Trajectory, integrate
 from runtime.tasks.mapping.history import RecentLog
 from runtime.tasks.mapping.live_slam import SlamWorker
-from runtime.tasks.mapping.slam import SlamBackend
+from runtime.tasks.mapping.slam import LiveMap, SlamBackend
 
 if TYPE_CHECKING:  # pragma: no cover
     from runtime.app import App
@@ -73,7 +77,14 @@ class MappingSession:
         self.slam: Optional[SlamWorker] = None
         if app.cfg.slam.enabled:
             slam, odo = app.cfg.slam, app.cfg.odometry
-            self.slam = SlamWorker(lambda: SlamBackend(slam, odo), slam.queue_depth)
+            self.slam = SlamWorker(lambda: SlamBackend(slam, odo), slam.queue_depth, after_node=self._after_node)
+        #: the scans handed to the map worker lately, (stamp, scan, odometry pose), with the SLAM
+        #: back end only: those after a rebuilt grid's newest node go into it again (follow)
+        self._recent: Deque[Tuple[float, LaserScan, Pose]] = collections.deque(
+            maxlen=app.cfg.slam.queue_depth + self.cfg.queue_depth)
+        #: the last grid rebuilt from the graph that was swapped in (what it was built from)
+        self.live_map: Optional[LiveMap] = None
+        self._loop: Optional[asyncio.AbstractEventLoop] = None
         self.running = False  # a session is collecting scans
         self.saving = 0  # saves in progress
         self.folder: Optional[Path] = None
@@ -218,6 +229,9 @@ class MappingSession:
         """A new session's pose graph (on the SLAM worker, after the scans it was given)."""
         if self.slam is not None:
             await asyncio.wrap_future(self.slam.reset())
+            self.builder.map_odom = None
+            self._recent.clear()
+            self.live_map = None
 
     async def _resume(self) -> None:
         assert self.folder is not None
@@ -324,9 +338,40 @@ class MappingSession:
                 self.counters["worker_backlog"] += 1
                 return
             scan, pose = self.backlog.popleft()
-            fut = asyncio.ensure_future(self.in_worker(integrate, self.grid, scan, pose))
+            if self.slam is not None:
+                self._recent.append((scan.stamp, scan, pose))
+            fut = asyncio.ensure_future(self.in_worker(integrate, self.grid, scan, self.builder.placed(pose)))
             self._jobs.append(fut)
             fut.add_done_callback(self._integrated)
+
+    def _after_node(self, backend: SlamBackend) -> None:
+        """On the SLAM worker's thread after each node: a rebuilt grid, when a solve moved the
+        nodes, goes to the loop (:meth:`follow`)."""
+        lm = backend.live_map(self.cfg)
+        loop = self._loop
+        if lm is not None and loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self.follow, lm)
+
+    def follow(self, lm: LiveMap) -> None:
+        """Swap in the grid the SLAM worker rebuilt from the corrected nodes: it becomes the live
+        grid (``map`` publications, status, the next save), the scans handed to the map worker
+        after its newest node go into it again, and later scans at the corrected pose (the
+        builder's ``map_odom``). Integrations still queued go to the old grid, which goes with
+        them. A grid of a session that has ended is dropped (a new session has a new graph)."""
+        if not self.running:
+            self.counters["rebuilt_maps_dropped"] += 1
+            return
+        self.builder.grid = lm.grid
+        self.builder.map_odom = lm.correction
+        self.live_map = lm
+        tail = [(scan, pose) for stamp, scan, pose in self._recent if stamp > lm.stamp]
+        if len(self._recent) == self._recent.maxlen and self._recent[0][0] > lm.stamp:
+            self.counters["rebuilt_map_scans_missed"] += 1  # older scans after its node fell out of _recent
+        self._recent.clear()
+        self.backlog.extendleft(reversed(tail))
+        self.counters["map_rebuilds"] += 1
+        self.counters["map_rebuild_tail"] += len(tail)
+        self._pump()
 
     def _integrated(self, fut: "asyncio.Future[Any]") -> None:
         try:
@@ -376,6 +421,7 @@ class MappingSession:
             subs.append(app.bus.subscribe(cfg.imu_topic, "mapping", depth=max(depth, 32), policy="latest"))
         subs += [app.bus.subscribe(t, "mapping", depth=max(depth, 4), policy="latest") for t in self.rover_topics()]
         self._inbox = inbox
+        self._loop = asyncio.get_running_loop()
 
         async def consume(sub: Subscription) -> None:
             async for msg in sub:

@@ -91,8 +91,8 @@ class LiveMap:
     stamp: float
     #: ``(N, 3)`` the graph pose of every node the grid was rebuilt at
     poses: np.ndarray
-    #: the node scans it was rebuilt from (their number) and how long it took
-    scans: int
+    #: the nodes whose scans it was rebuilt from, and how long it took (s)
+    kept: np.ndarray
     seconds: float
 
 
@@ -234,7 +234,7 @@ class SlamBackend:
         self._live_poses, self._live_correction, self._live_stamp = X, self.correction(), stamp
         self.rebuilds += 1
         self.rebuild_s_max = max(self.rebuild_s_max, dt)
-        return LiveMap(grid, self._live_correction.copy(), stamp, X, len(self.kept), dt)
+        return LiveMap(grid, self._live_correction.copy(), stamp, X, np.array(self.kept, dtype=np.int64), dt)
 
     def finish(self) -> None:
         self.closer.finish()
