@@ -24,6 +24,14 @@ Verdict: ``bounded`` when the archive, tile count and map box of the last window
 at the middle of the run (a deterministic computation: no noise tolerance needed), else ``GROWS``.
 ``--no-popup`` runs the same drive without the panel (the control: there the estimate stays within
 centimetres of the truth and every structure stops growing after the first lap).
+
+With ``[slam]`` on (the rover profile's, or ``--slam on``) the SLAM back end takes every registered
+scan as the live mapping session's worker does (:class:`runtime.tasks.mapping.slam.SlamBackend`,
+inline here) and the grid follows the graph as it does live (:meth:`SlamBackend.live_map` swapped
+into the mapper, later scans at the corrected pose). Then per window also: ``slam_err_m`` /
+``slam_err_max_m`` (the graph's estimate: the odometry pose composed with map->odom), the nodes
+(``slam_nodes``) and those keeping a scan and loop points (``slam_kept``, ``slam_mb``), loops
+accepted and live rebuilds; ``slam_kept`` joins the verdict's no-growth figures.
 """
 
 from __future__ import annotations
@@ -60,6 +68,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--halts", type=nonneg_int, default=0, metavar="N",
                    help="instead of the panel, N world-fixed obstacles per lap that the rover halts for (as scout demo --profile rover)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="noise seed")
+    p.add_argument("--slam", default="profile", choices=("profile", "on", "off"),
+                   help="the SLAM back end: as the rover profile's [slam] says (default), or on / off over it")
 
 
 @dataclass
@@ -71,6 +81,7 @@ class _Rig:
     sub: Any
     pipe: Any
     mapper: Any
+    slam: Any = None  # the SLAM back end with [slam] on
 
     @classmethod
     def build(cls, cfg: Any, world: Any, sc: Any, seed: int) -> "_Rig":
@@ -89,10 +100,25 @@ class _Rig:
         pipe = Pipeline2D(cfg.odometry, cfg.deskew)
         mapper = OfflineMapper(cfg.mapping)
         pipe.on_registered.append(mapper.add)
+        slam = None
+        if cfg.slam.enabled:
+            from runtime.tasks.mapping.slam import SlamBackend
+
+            slam = SlamBackend(cfg.slam, cfg.odometry)
+
+            def follow(reg: Any) -> None:
+                # after the mapper: a rebuilt grid holds this node's scan already (as the live
+                # session's re-inserts only scans after the rebuild's newest node)
+                if slam.add(reg):
+                    lm = slam.live_map(cfg.mapping)
+                    if lm is not None:
+                        mapper.grid, mapper.map_odom = lm.grid, lm.correction
+
+            pipe.on_registered.append(follow)
         lid = LakibeamEmulator(world, sc, ("127.0.0.1", 9), frequency=10, resolution=0.25, keep_truth=0, seed=seed,
                                timestamp_start=2**32 - 30_000_000)
         lid.reset_timeline(0.0)
-        return cls(lid, feed, sub, pipe, mapper)
+        return cls(lid, feed, sub, pipe, mapper, slam)
 
 
 @dataclass
@@ -108,8 +134,10 @@ class _Errors:
     err_max_at: float = math.nan
     failed_at: List[float] = field(default_factory=list)
     obstacle_scans: int = 0
+    slam_now: float = math.nan
+    slam_max: float = 0.0
 
-    def add(self, scan: Any, pose: Any, failed: bool) -> None:
+    def add(self, scan: Any, pose: Any, failed: bool, slam: Any = None) -> None:
         from algos import se2
 
         t = scan.stamp - HOST0
@@ -124,6 +152,10 @@ class _Errors:
         self.err_now = math.hypot(e[0] - gt[0], e[1] - gt[1])
         if self.err_now > self.err_max:
             self.err_max, self.err_max_at = self.err_now, t
+        if slam is not None:
+            g = se2.compose(self.align, se2.compose(slam.correction(), pose))
+            self.slam_now = math.hypot(g[0] - gt[0], g[1] - gt[1])
+            self.slam_max = max(self.slam_max, self.slam_now)
 
 
 def _row(t: float, rig: _Rig, errs: _Errors) -> Dict[str, Any]:
@@ -144,7 +176,18 @@ def _row(t: float, rig: _Rig, errs: _Errors) -> Dict[str, Any]:
         "err_max_at_s": round(errs.err_max_at, 1),
         "failed_matches": int(od.counters.get("failed", 0)),
         "revisit_snaps": int(od.counters.get("revisit_snaps", 0)),
+        **(_slam_row(rig.slam, errs) if rig.slam is not None else {}),
     }
+
+
+def _slam_row(b: Any, errs: _Errors) -> Dict[str, Any]:
+    mem = b.memory_bytes()
+    c = b.closer.counters
+    return {"slam_err_m": round(errs.slam_now, 3), "slam_err_max_m": round(errs.slam_max, 3),
+            "slam_nodes": len(b.closer.nodes), "slam_kept": len(b.kept),
+            "slam_mb": round((mem["node_scans"] + mem["loop_points"]) / 2**20, 2),
+            "loops_accepted": c["loops_accepted"], "loops_tried": c["loops_tried"], "live_rebuilds": b.rebuilds,
+            "live_rebuild_s_max": round(b.rebuild_s_max, 3)}
 
 
 def _drive(rig: _Rig, errs: _Errors, clock: List[float], seconds: float, window: float) -> List[Dict[str, Any]]:
@@ -169,10 +212,10 @@ def _drive(rig: _Rig, errs: _Errors, clock: List[float], seconds: float, window:
             pe = pipe.process(scan)
             if pe is None:
                 continue
-            errs.add(scan, pe.pose, pipe.odometry.counters.get("failed", 0) != nfail)
+            errs.add(scan, pe.pose, pipe.odometry.counters.get("failed", 0) != nfail, rig.slam)
         if t_last >= next_t:
             rows.append(_row(t_last, rig, errs))
-            errs.err_max = 0.0
+            errs.err_max = errs.slam_max = 0.0
             next_t += window
     if not rows or rows[-1]["t_s"] < seconds - window / 2:
         rows.append(_row(seconds, rig, errs))
@@ -201,6 +244,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                            on=float(getattr(args, "on", 0.6)), t0=0.0, clock=sc.now)
     with tempfile.TemporaryDirectory(prefix="scout-soak-offline-") as d:
         cfg = rover_real_config(Path(d), {"lakibeam": {"dest_port": 9, "ip": "127.0.0.2"}})
+        slam_arg = str(getattr(args, "slam", "profile"))
+        if slam_arg != "profile":
+            import msgspec
+
+            cfg = msgspec.structs.replace(cfg, slam=msgspec.structs.replace(cfg.slam, enabled=slam_arg == "on"))
         rig = _Rig.build(cfg, world, sc, seed)
         errs = _Errors(sc, halts)
         w0 = time.perf_counter()
@@ -211,7 +259,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         cpu = time.process_time() - c0
         wall = time.perf_counter() - w0
     mid = rows[(len(rows) - 1) // 2]
-    keys = ("archive", "tiles", "map_box_cells")
+    keys = ("archive", "tiles", "map_box_cells") + (("slam_kept",) if rig.slam is not None else ())
     grown = {k: [mid[k], rows[-1][k]] for k in keys if rows[-1][k] > mid[k]}
     return {
         "verdict": "bounded" if not grown else "GROWS",
@@ -225,6 +273,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "per_window": rows,
         "after_save": {k: final[k] for k in ("tiles", "grid_mb")},
         "odometry_counters": dict(rig.pipe.odometry.counters),
+        **({"slam": rig.slam.status()} if rig.slam is not None else {}),
         "failed_match_reasons": dict(rig.pipe.odometry.fail_reasons),
         "failed_match_times_s": errs.failed_at,
         "processing_cpu_s": round(cpu, 1),
@@ -238,4 +287,5 @@ def checks(fig: Dict[str, Any]) -> List[Dict[str, Any]]:
     grown = fig.get("grown_since_mid_run") or {}
     last = (fig.get("per_window") or [{}])[-1]
     return [check(f"{k}: mid-run -> end", f"{grown[k][0]} -> {grown[k][1]}" if k in grown else last.get(k),
-                  budget="no growth after mid-run", ok=k not in grown) for k in ("archive", "tiles", "map_box_cells")]
+                  budget="no growth after mid-run", ok=k not in grown)
+            for k in ("archive", "tiles", "map_box_cells") + (("slam_kept",) if "slam_kept" in last else ())]
