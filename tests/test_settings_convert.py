@@ -187,7 +187,8 @@ PAIRS = [
                 ("max_segment_length", "normal_window", "max_flatness", "segment_range_factor")},
         settings_only={"enabled": "builds the back end", "queue_depth": "the live worker's queue (runtime.tasks.mapping.live_slam)",
                        **{k: "node memory and the live grid: the back end around the closer (runtime.tasks.mapping.slam)" for k in
-                          ("node_cover_xy", "node_cover_yaw", "max_node_scans", "rebuild_min_shift", "rebuild_min_interval")}},
+                          ("node_cover_xy", "node_cover_yaw", "max_node_scans", "rebuild_min_shift", "rebuild_min_interval",
+                           "node_min_range")}},
     ),
     Pair(
         LioSettings,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Iterator, List, Optional, Tuple
 
+import msgspec
 import numpy as np
 
 from algos import se2
@@ -134,3 +135,19 @@ def test_cap_drops_the_oldest_first() -> None:
     assert n > 40
     assert b.kept == list(range(n - 20, n)) and b.dropped == {"covered": 0, "cap": n - 20}
     assert b.rebuild_grid(MappingSettings()).stats.scans == 20
+
+
+def test_node_min_range_leaves_what_rides_along_out_of_the_loop_points() -> None:
+    """``node_min_range``: returns nearer than it (a panel riding in front of a rover) are not loop
+    points (NaN rows, so the scan's order stays); the rebuild's scan keeps every range."""
+    reg, _ = next(laps(0.1))
+    ranges = reg.scan.ranges.copy()
+    ranges[:10] = 0.5
+    reg = RegisteredScan(stamp=reg.stamp, recv=reg.recv, pose=reg.pose,
+                         scan=msgspec.structs.replace(reg.scan, ranges=ranges))
+    for near in (0.0, 1.0):
+        b = SlamBackend(slam_settings(node_min_range=near, node_max_points=0), OdometrySettings())
+        b.add(reg)
+        pts = b.closer.nodes[0].points
+        assert np.array_equal(np.isnan(pts[:, 0]), ~(ranges >= max(near, OdometrySettings().min_range)))
+        assert np.array_equal(b.node_scans[0].ranges, ranges)

@@ -19,6 +19,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     enabled: Annotated[bool, doc("run the back end (loop closure, optimised trajectory and map)")] = False
     node_distance: Annotated[float, doc("a graph node every this much travel", "m", gt=0)] = 0.5
     node_angle: Annotated[float, doc("... or this much turn", "rad", gt=0)] = 0.35
+    node_min_range: Annotated[float, doc("a node's loop points leave out returns nearer than this (and [odometry] min_range): something that moves with the sensor", "m", ge=0)] = 0.0
     node_max_points: Annotated[int, doc("points kept per node (every k-th beam; 0 = all)", ge=0)] = 360
     edge_sigma_xy: Annotated[float, doc("odometry edge: translation standard deviation", "m", gt=0)] = 0.01
     edge_sigma_xy_rel: Annotated[float, doc("... plus this per metre of the edge", gt=0)] = 0.02
