@@ -53,7 +53,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     node_cover_yaw: Annotated[float, doc("... and within this turn of it", "rad", ge=0)] = 0.35
     max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~40 KB a node)", ge=0)] = 1000
     rebuild_min_shift: Annotated[float, doc("live: rebuild the grid after a solve moved a node this far from where the live grid has it", "m", gt=0)] = 0.1
-    rebuild_min_interval: Annotated[float, doc("live: at most one grid rebuild per this much time of the data", "s", ge=0)] = 10.0
+    rebuild_min_interval: Annotated[float, doc("live: at most one grid rebuild per this much time of the data (a rebuild integrates every kept node scan: ~1 s at 600 on this VM)", "s", ge=0)] = 30.0
     optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10
     optimize_max_seconds: Annotated[float, doc("live: an incremental solve stops after the step that ends past this (0 = no bound; scout replay: none)", "s", ge=0)] = 0.5
     queue_depth: Annotated[int, doc("live: registered scans waiting for the back end's worker (oldest skipped, counted)", ge=1)] = 100
