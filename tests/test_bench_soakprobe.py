@@ -41,3 +41,16 @@ def test_an_obstacle_in_the_corridor_does_not_pull_a_revisit_along_it() -> None:
     res = soakprobe.run(args)
     assert res["per_window"][-1]["err_max_m"] < 0.1, res["per_window"]
     assert res["odometry_counters"].get("revisit_refused", 0) >= 1
+
+
+def test_short_run_with_slam_reports_the_graph_and_its_node_memory() -> None:
+    args = argparse.Namespace(seconds=12.0, window=4.0, period=1.2, on=0.6, no_popup=True, seed=0, slam="on")
+    res = soakprobe.run(args)
+    rows = res["per_window"]
+    nodes = [r["slam_nodes"] for r in rows]
+    assert nodes == sorted(nodes) and nodes[-1] > nodes[0] > 0
+    # the first lap has no earlier visit to cover a node: every node keeps its scan
+    assert [r["slam_kept"] for r in rows] == nodes and rows[-1]["slam_mb"] > 0
+    assert all(r["slam_err_max_m"] < 0.05 for r in rows), rows  # no loop yet: the graph is the odometry
+    assert res["slam"]["memory"]["kept_nodes"] == nodes[-1]
+    assert any(c["figure"].startswith("slam_kept") for c in soakprobe.checks(res))
