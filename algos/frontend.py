@@ -48,8 +48,11 @@ class FrontEndParams:
     doubt_turn_rate: float
     #: ... or is degenerate (when this is True)
     doubt_degenerate: bool
-    #: the correlative ICP result replaces the plain one only when its score is this much higher
+    #: the correlative ICP result replaces the plain one only when its score is this much higher ...
     margin: float
+    #: ... plus this per metre it lies farther from the prior than the plain result does (see
+    #: :func:`prefer_correlative`: in a corridor every position along it scores alike)
+    margin_per_m: float
     #: the correlative search's best must score at least this (grid score, 0..1) to be refined
     min_search_score: float
     #: only scan points nearer than this (m) enter the search (0 = all): far points make the yaw
@@ -81,6 +84,31 @@ def doubtful(res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm
         if turn / dt > prm.doubt_turn_rate:
             return True
     return False
+
+
+def prefer_correlative(
+    plain: IcpResult, corr: IcpResult, prior: np.ndarray, gap: bool, prm: FrontEndParams,
+) -> bool:
+    """Does the ICP result refined from the correlative search (``corr``) replace the plain one?
+
+    It must explain the scan better by ``margin``, and by ``margin_per_m`` more for every metre it
+    lies farther from the ``prior`` than the plain result. Why the distance term: in a corridor
+    (aces has several, two walls and nothing ahead within range) every position along it explains
+    the scan alike, so the search's best is anywhere in its window and wins or loses by noise. A
+    win by 0.02 that moved the pose 0.28 m back along the corridor was kept, the constant-velocity
+    model then carried that jump on as a velocity, and the estimate ended 3 m short. A genuine
+    miss of the prior (a fast turn) gains far more than such a margin. After a gap the prior is
+    no position at all (the search is centred on the last pose), so only ``margin`` applies."""
+    if not corr.ok:
+        return False
+    if not plain.ok:
+        return True
+    need = prm.margin
+    if not gap and prm.margin_per_m > 0.0:
+        dc = se2.between(prior, corr.pose)
+        dp = se2.between(prior, plain.pose)
+        need += prm.margin_per_m * max(0.0, math.hypot(dc[0], dc[1]) - math.hypot(dp[0], dp[1]))
+    return corr.score > plain.score + need
 
 
 def after_gap(dt: float, prm: FrontEndParams) -> bool:
@@ -117,4 +145,4 @@ class CorrelativeSearch:
         return correlative.match(map_points, pts, guess, s, grid=self._grid)
 
 
-__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful"]
+__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful", "prefer_correlative"]

@@ -36,7 +36,7 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
-from algos.frontend import CorrelativeSearch, FrontEndParams, after_gap, doubtful
+from algos.frontend import CorrelativeSearch, FrontEndParams, after_gap, doubtful, prefer_correlative
 from algos.icp import IcpParams, IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -337,7 +337,7 @@ class LaserOdometry:
         r = self.matcher.match(ref, q, c.pose)
         runs += 1
         self.last_hypotheses.append(("correlative", r.score, r.ok, r.reason))
-        if r.ok and (not res.ok or r.score > res.score + fe.margin):
+        if prefer_correlative(res, r, guess, gap, fe):
             self.counters["frontend_kept"] += 1
             return r, "correlative", runs
         return res, prior, runs

@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from algos import se2
+from algos.metrics import relation_metric, relations_within
 from algos.odometry import LaserOdometry
+from drivers.formats.carmen import open_text
+from runtime.cli import main as cli
+from runtime.commands.eval import load_relations, load_tum
 from runtime.messages import LaserScan
 from runtime.pipeline2d import Pipeline2D
 from runtime.settings.odometry import OdometrySettings
@@ -86,3 +91,44 @@ def test_after_a_gap_the_wide_search_finds_a_large_turn() -> None:
         out[gap] = (math.hypot(d[0], d[1]), abs(d[2]))
     assert out[0.0][1] > math.radians(20.0), out  # the normal window (± 25 deg) cannot reach it
     assert out[1.0][0] < 0.03 and out[1.0][1] < math.radians(0.5), out
+
+
+#: FLASER records [950, 1150) of aces (t 222-254 s): the robot drives 5 m down a corridor whose two
+#: walls are all the scanner sees (nothing ahead within range), so the laser says little about the
+#: motion along it. Laser only (config/carmen-laser.toml), the 49 relations inside the slice were
+#: 0.127 m (mean) with the profile before the laser-only ICP settings and the corridor-aware choice
+#: (the estimate ended 3.2 m short of the log-odometry run's); recorded after: 0.075 m (0.7 m).
+ACES_CORRIDOR = (950, 1150)
+ACES_CORRIDOR_BOUND_M = 0.10
+ACES_CORRIDOR_BOUND_DEG = 0.35  # recorded 0.25 deg before and after: the walls fix the heading
+
+
+def _aces_slice(shared: Path, out: Path, first: int, end: int) -> Path:
+    """The header (comments, PARAM) and the laser records ``first`` .. ``end - 1`` of aces."""
+    keep, n = [], 0
+    with open_text(shared / "carmen" / "aces.clf.bz2") as f:
+        for line in f:
+            if line.startswith(("#", "PARAM")):
+                keep.append(line)
+            elif line.startswith("FLASER"):
+                if first <= n < end:
+                    keep.append(line)
+                n += 1
+                if n >= end:
+                    break
+    out.write_text("".join(keep))
+    return out
+
+
+def test_laser_only_aces_corridor_slice_stays_accurate(shared_data: Path, tmp_path: Path, capsys) -> None:
+    log = _aces_slice(shared_data, tmp_path / "aces-corridor.clf", *ACES_CORRIDOR)
+    cfg = Path(__file__).resolve().parents[1] / "config" / "carmen-laser.toml"
+    assert cli(["replay", str(log), "--config", str(cfg), "--out", str(tmp_path / "o"), "--progress", "never"]) == 0
+    folder = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    st, poses = load_tum(str(folder / "trajectory.tum"))
+    assert st.shape[0] == ACES_CORRIDOR[1] - ACES_CORRIDOR[0]
+    rel = relations_within(load_relations(str(shared_data / "carmen" / "aces.relations")), st[0], st[-1])
+    m = relation_metric(st, poses, rel)
+    assert m["matched"] == len(rel) == 49
+    assert m["trans_abs_m"]["mean"] < ACES_CORRIDOR_BOUND_M, m["trans_abs_m"]
+    assert m["rot_abs_deg"]["mean"] < ACES_CORRIDOR_BOUND_DEG, m["rot_abs_deg"]

@@ -239,6 +239,11 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     frontend_margin: Annotated[
         float, doc("the refined correlative match wins only with a score higher by this much", ge=0, le=1)
     ] = 0.02
+    frontend_margin_per_m: Annotated[
+        float,
+        doc("... plus this much per metre it lies farther from the prior than the plain match (in a corridor "
+            "every position along it scores alike; 0 = no such term)", "1/m", ge=0),
+    ] = 0.0
     frontend_min_search_score: Annotated[
         float, doc("the correlative search's best must score at least this to be refined", ge=0, le=1)
     ] = 0.3
