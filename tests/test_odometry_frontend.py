@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from algos import se2
+from algos.frontend import prefer_correlative
+from algos.icp import IcpResult
 from algos.metrics import relation_metric, relations_within
 from algos.odometry import LaserOdometry
 from drivers.formats.carmen import open_text
@@ -96,8 +98,8 @@ def test_after_a_gap_the_wide_search_finds_a_large_turn() -> None:
 #: FLASER records [950, 1150) of aces (t 222-254 s): the robot drives 5 m down a corridor whose two
 #: walls are all the scanner sees (nothing ahead within range), so the laser says little about the
 #: motion along it. Laser only (config/carmen-laser.toml), the 49 relations inside the slice were
-#: 0.127 m (mean) with the profile before the laser-only ICP settings and the corridor-aware choice
-#: (the estimate ended 3.2 m short of the log-odometry run's); recorded after: 0.075 m (0.7 m).
+#: 0.127 m (mean) with the profile before its laser-only ICP settings (trim floor, iterations: the
+#: estimate ended 3.2 m short of the log-odometry run's); recorded after: 0.075 m (0.7 m short).
 ACES_CORRIDOR = (950, 1150)
 ACES_CORRIDOR_BOUND_M = 0.10
 ACES_CORRIDOR_BOUND_DEG = 0.35  # recorded 0.25 deg before and after: the walls fix the heading
@@ -132,3 +134,22 @@ def test_laser_only_aces_corridor_slice_stays_accurate(shared_data: Path, tmp_pa
     assert m["matched"] == len(rel) == 49
     assert m["trans_abs_m"]["mean"] < ACES_CORRIDOR_BOUND_M, m["trans_abs_m"]
     assert m["rot_abs_deg"]["mean"] < ACES_CORRIDOR_BOUND_DEG, m["rot_abs_deg"]
+
+
+def _icp(pose, score: float, ok: bool = True) -> IcpResult:
+    return IcpResult(pose=np.array(pose, dtype=float), ok=ok, iterations=5, correspondences=100, inliers=90,
+                     rms=0.01, covariance=np.eye(3), information=np.eye(3), score=score)
+
+
+def test_a_correlative_result_far_along_a_corridor_must_pay_for_its_distance() -> None:
+    """aces scan 5125: the search's best lay 0.28 m back along the corridor and won by 0.02."""
+    fe = replace(pp.odometry().frontend, margin=0.01)
+    prior = np.array([1.0, 2.0, 0.3])
+    plain = _icp(prior, 0.74)
+    slid = _icp(se2.compose(prior, (-0.28, 0.0, 0.0)), 0.76)
+    assert prefer_correlative(plain, slid, prior, False, replace(fe, margin_per_m=0.0))
+    assert not prefer_correlative(plain, slid, prior, False, replace(fe, margin_per_m=0.5))
+    assert prefer_correlative(plain, slid, prior, True, replace(fe, margin_per_m=0.5))  # after a gap: no prior
+    turn = _icp(se2.compose(prior, (0.05, 0.0, 0.4)), 0.85)  # a missed fast turn gains far more
+    assert prefer_correlative(_icp(prior, 0.35), turn, prior, False, replace(fe, margin_per_m=0.5))
+    assert prefer_correlative(_icp(prior, 0.9, ok=False), slid, prior, False, replace(fe, margin_per_m=0.5))
