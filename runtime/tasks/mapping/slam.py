@@ -16,9 +16,10 @@ corrected nodes and the map->odom correction later scans are inserted with).
 **Memory is bounded by the place, not the time** (issue 16): a node keeps its scan (for the rebuild)
 and its points (for the loop search, :meth:`algos.loops.LoopCloser.forget_points`) only while no
 older node covers its place: one at least ``[slam] loop_min_travel`` of travel older (an earlier
-visit) within ``node_cover_xy`` / ``node_cover_yaw`` by the graph. A new node is checked after its
-own loop search (which needs its points once), and every node again after each solve (a closed
-loop moves a revisit onto the first visit). On top, ``max_node_scans`` caps the nodes that keep
+visit) within ``node_cover_xy`` / ``node_cover_yaw`` by the graph, where an accepted loop edge joins
+the two stretches (``SlamBackend._verified``: before that the graph's poses are the odometry's).
+A new node is checked after its own loop search (which needs its points once), and every node
+again after each solve (a closed loop moves a revisit onto the first visit). On top, ``max_node_scans`` caps the nodes that keep
 anything, the oldest dropped first. A dropped node keeps its graph pose and edges (the trajectory
 and :meth:`LoopCloser.correct` are unchanged); the rebuild has nothing of its own for it and shows
 its place through the older node's scan (the first visit: a later change of the place, such as a
@@ -40,7 +41,7 @@ from scipy.spatial import cKDTree
 from algos import se2
 from algos.correlative import CorrelativeParams
 from algos.loops import LoopCloser, LoopParams
-from algos.posegraph import PoseGraphParams
+from algos.posegraph import LOOP, PoseGraphParams
 from algos.grid import OccupancyGrid
 from runtime.messages import LaserScan, RegisteredScan
 from runtime.pipeline2d import icp_params, scan_to_points
@@ -159,7 +160,28 @@ class SlamBackend:
         X = self.closer.graph.pose_array()
         d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
         dyaw = np.abs(se2.wrap(X[old, 2] - X[j, 2]))
-        return bool(np.any((d <= s.node_cover_xy) & (dyaw <= s.node_cover_yaw)))
+        near = (d <= s.node_cover_xy) & (dyaw <= s.node_cover_yaw)
+        return bool(np.any(self._verified(np.full(int(near.sum()), j), old[near])))
+
+    def _verified(self, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+        """Per pair, whether an accepted loop edge joins the two stretches of the trajectory (each
+        end within ``loop_submap_nodes`` nodes of ``new`` and of ``old``). Why: before a loop has
+        been closed there, the graph's poses are the drifting odometry's, and two visits that
+        coincide by them can be different places (the hospital log's revisits come after 13-42 m
+        of drift): dropping the later node then would leave a hole where the loop, once closed,
+        moves it, and take its points from the candidates that would close it."""
+        g = self.closer.graph
+        loops = np.flatnonzero(np.array(g.ekind, dtype=np.int64) == LOOP)
+        if loops.size == 0 or new.size == 0:
+            return np.zeros(new.size, dtype=bool)
+        a = np.array(g.ei, dtype=np.int64)[loops]
+        b = np.array(g.ej, dtype=np.int64)[loops]
+        w = max(1, self.settings.loop_submap_nodes)
+
+        def joins(u: np.ndarray, v: np.ndarray) -> np.ndarray:  # (pairs, loops)
+            return (np.abs(u[:, None] - a[None, :]) <= w) & (np.abs(v[:, None] - b[None, :]) <= w)
+
+        return np.any(joins(new, old) | joins(old, new), axis=1)
 
     def _sweep(self) -> None:
         """After a solve: drop every kept node whose place an older kept node covers (in age order,
@@ -175,6 +197,8 @@ class SlamBackend:
             return
         a, b = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])  # a older
         ok = (travel[b] - travel[a] >= s.loop_min_travel) & (np.abs(se2.wrap(X[b, 2] - X[a, 2])) <= s.node_cover_yaw)
+        a, b = a[ok], b[ok]
+        ok = self._verified(kept[b], kept[a])
         a, b = a[ok], b[ok]
         gone = np.zeros(kept.size, dtype=bool)
         for ia, ib in sorted(zip(a.tolist(), b.tolist()), key=lambda p: p[1]):
