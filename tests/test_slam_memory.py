@@ -128,6 +128,18 @@ def test_drifting_laps_are_pulled_back_and_then_bounded() -> None:
     assert b.closer.counters["loops_accepted"] >= 3
 
 
+def test_no_node_is_dropped_where_no_loop_has_verified_the_revisit() -> None:
+    """Two visits that coincide by the graph's poses are the same place only once a loop edge joins
+    them: before that the poses are the odometry's, which can lay one corridor over another (the
+    hospital log). Without loop search (``loop_every = 0``) nothing verifies a revisit, so every node
+    keeps its scan and points, although the second lap runs over the first."""
+    b = SlamBackend(slam_settings(loop_every=0), OdometrySettings())
+    rows = run_laps(b, 2.0)
+    assert rows[-1][1] > 1.8 * rows[0][1]
+    assert b.closer.graph.loop_count() == 0
+    assert b.dropped == {"covered": 0, "cap": 0} and len(b.kept) == len(b.closer.nodes)
+
+
 def test_cap_drops_the_oldest_first() -> None:
     b = SlamBackend(slam_settings(node_cover_xy=0.0, max_node_scans=20), OdometrySettings())
     run_laps(b, 1.5)
