@@ -45,6 +45,7 @@ Pure numpy/scipy (algos/): no I/O, nothing from runtime/ or drivers/.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 import math
 from dataclasses import dataclass, replace
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -69,6 +70,7 @@ class LoopParams:
     node_distance: float
     node_angle: float
     node_max_points: int
+    table_cache: int
     edge_sigma_xy: float
     edge_sigma_xy_rel: float
     edge_sigma_yaw: float
@@ -151,6 +153,8 @@ class LoopCloser:
         self._since_opt = 0
         self._dirty = False
         self._wide_cursor = -1
+        #: the nodes holding a matcher table, least recently used first (``_table``)
+        self._tables: "OrderedDict[int, Node]" = OrderedDict()
 
     # -- input -------------------------------------------------------------------------------------
     def add(self, stamp: float, odom_pose: Sequence[float], points: np.ndarray) -> bool:
@@ -198,6 +202,7 @@ class LoopCloser:
         older node, or a cap): no candidate and no submap part from now on."""
         self.nodes[k].points = np.zeros((0, 2), dtype=np.float32)  # not a view: the buffer goes
         self.nodes[k].table = None
+        self._tables.pop(id(self.nodes[k]), None)
 
     # -- loops -------------------------------------------------------------------------------------
     def _older(self, j: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -238,10 +243,21 @@ class LoopCloser:
         return out
 
     def _table(self, n: Node) -> np.ndarray:
+        """Node ``n``'s matcher table, built on first use and kept for the ``table_cache`` nodes used
+        last. Why a cache: a table is ten times its node's points (29 KB at 360), and the loop search
+        touches the nodes around a few candidates at a time; a table evicted is rebuilt from the
+        points, the same bytes, so the bound changes the cost only, never a result."""
         prm = self.params
+        key = id(n)
         if n.table is None:
             n.table = build_table(n.points.astype(np.float64), prm.max_segment_length, prm.normal_window,
                                   prm.max_flatness, prm.segment_range_factor)
+            self._tables[key] = n
+            while prm.table_cache > 0 and len(self._tables) > prm.table_cache:
+                _, old = self._tables.popitem(last=False)
+                old.table = None
+        elif key in self._tables:
+            self._tables.move_to_end(key)
         return n.table
 
     def _reference(self, k: int) -> Tuple[Reference, np.ndarray]:

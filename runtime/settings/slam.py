@@ -21,6 +21,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     node_angle: Annotated[float, doc("... or this much turn", "rad", gt=0)] = 0.35
     node_min_range: Annotated[float, doc("a node's loop points leave out returns nearer than this (and [odometry] min_range): something that moves with the sensor", "m", ge=0)] = 0.0
     node_max_points: Annotated[int, doc("points kept per node (every k-th beam; 0 = all)", ge=0)] = 360
+    table_cache: Annotated[int, doc("matcher tables kept, for the nodes the loop search used last (~29 KB each at 360 points; evicted ones are rebuilt, same result; 0 = keep all)", ge=0)] = 256
     edge_sigma_xy: Annotated[float, doc("odometry edge: translation standard deviation", "m", gt=0)] = 0.01
     edge_sigma_xy_rel: Annotated[float, doc("... plus this per metre of the edge", gt=0)] = 0.02
     edge_sigma_yaw: Annotated[float, doc("odometry edge: yaw standard deviation", "rad", gt=0)] = 0.003
@@ -52,7 +53,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     search_global_window_xy: Annotated[float, doc("wide search: the correlative window around the old node itself", "m", gt=0)] = 8.0
     node_cover_xy: Annotated[float, doc("a node within this of an older node (by the graph, loop_min_travel back) keeps only its pose: no scan, no loop points (0 = keep all)", "m", ge=0)] = 0.4
     node_cover_yaw: Annotated[float, doc("... and within this turn of it", "rad", ge=0)] = 0.35
-    max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~40 KB a node)", ge=0)] = 1000
+    max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~9 KB a node at 1440 beams: its ranges and 360 points)", ge=0)] = 3000
     rebuild_min_shift: Annotated[float, doc("live: rebuild the grid after a solve moved a node this far from where the live grid has it", "m", gt=0)] = 0.1
     rebuild_min_interval: Annotated[float, doc("live: at most one grid rebuild per this much time of the data (a rebuild integrates every kept node scan: ~1 s at 600 on this VM)", "s", ge=0)] = 30.0
     optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10

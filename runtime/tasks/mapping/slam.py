@@ -24,8 +24,10 @@ anything, the oldest dropped first. A dropped node keeps its graph pose and edge
 and :meth:`LoopCloser.correct` are unchanged); the rebuild has nothing of its own for it and shows
 its place through the older node's scan (the first visit: a later change of the place, such as a
 moved box, shows only until the next rebuild). Stored per kept node: the scan's ranges (float32,
-the intensities and beam times dropped: 5.8 KB at 1440 beams), the loop points (2.9 KB at 360) and
-their matcher table once built (N x 10 float64: 29 KB at 360).
+the intensities and beam times dropped: 5.8 KB at 1440 beams) and the loop points (2.9 KB at 360);
+matcher tables (N x 10 float64: 29 KB at 360) only for the ``[slam] table_cache`` nodes the loop
+search used last. The cap is a backstop (3000 nodes, ~27 MB at 1440 beams): the hospital log has 2,328
+nodes, and a cap of 1000 took its first visits' points before the loops that needed them.
 """
 
 from __future__ import annotations
