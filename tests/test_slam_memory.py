@@ -163,3 +163,19 @@ def test_node_min_range_leaves_what_rides_along_out_of_the_loop_points() -> None
         pts = b.closer.nodes[0].points
         assert np.array_equal(np.isnan(pts[:, 0]), ~(ranges >= max(near, OdometrySettings().min_range)))
         assert np.array_equal(b.node_scans[0].ranges, ranges)
+
+
+def test_matcher_tables_are_a_bounded_cache_that_changes_no_result() -> None:
+    """``table_cache``: at most that many nodes hold a matcher table (the loop search's largest
+    per-node structure); an evicted table is rebuilt from the node's points, so the loops and the
+    trajectory are the same as with every table kept."""
+    runs = {}
+    for cache in (0, 4):
+        b = SlamBackend(slam_settings(table_cache=cache, node_cover_xy=0.0), OdometrySettings())
+        run_laps(b, 2.0, drift=0.02)
+        tables = sum(1 for n in b.closer.nodes if n.table is not None)
+        runs[cache] = (b.closer.trajectory(), dict(b.closer.counters), tables)
+    assert runs[4][2] <= 4 < runs[0][2]
+    assert runs[0][1]["loops_accepted"] >= 2
+    assert runs[4][1] == runs[0][1]
+    assert np.array_equal(runs[4][0], runs[0][0])
