@@ -17,17 +17,18 @@ corrected nodes and the map->odom correction later scans are inserted with).
 and its points (for the loop search, :meth:`algos.loops.LoopCloser.forget_points`) only while no
 older node covers its place: one at least ``[slam] loop_min_travel`` of travel older (an earlier
 visit) within ``node_cover_xy`` / ``node_cover_yaw`` by the graph, where an accepted loop edge joins
-the two stretches (``SlamBackend._verified``: before that the graph's poses are the odometry's).
-A new node is checked after its own loop search (which needs its points once), and every node
-again after each solve (a closed loop moves a revisit onto the first visit). On top, ``max_node_scans`` caps the nodes that keep
-anything, the oldest dropped first. A dropped node keeps its graph pose and edges (the trajectory
-and :meth:`LoopCloser.correct` are unchanged); the rebuild has nothing of its own for it and shows
-its place through the older node's scan (the first visit: a later change of the place, such as a
-moved box, shows only until the next rebuild). Stored per kept node: the scan's ranges (float32,
-the intensities and beam times dropped: 5.8 KB at 1440 beams) and the loop points (2.9 KB at 360);
-matcher tables (N x 10 float64: 29 KB at 360) only for the ``[slam] table_cache`` nodes the loop
-search used last. The cap is a backstop (3000 nodes, ~27 MB at 1440 beams): the hospital log has 2,328
-nodes, and a cap of 1000 took its first visits' points before the loops that needed them.
+the two stretches (``SlamBackend._verified``: before that the graph's poses are the odometry's). A
+new node is checked after its own loop search (which needs its points once), and every node again
+after each solve (a closed loop moves a revisit onto the first visit). On top, ``max_node_scans``
+caps the nodes that keep anything, the oldest dropped first. A dropped node keeps its graph pose and
+edges (the trajectory and :meth:`LoopCloser.correct` are unchanged); the rebuild has nothing of its
+own for it and shows its place through the older node's scan (the first visit: a later change of the
+place, such as a moved box, shows only until the next rebuild). Stored per kept node: the scan's
+ranges (float32, the intensities and beam times dropped: 5.8 KB at 1440 beams) and the loop points
+(2.9 KB at 360); matcher tables (N x 10 float64: 29 KB at 360) only for the ``[slam] table_cache``
+nodes the loop search used last. The cap is a backstop (3000 nodes, ~27 MB at 1440 beams): the
+hospital log has 2,328 nodes, and a cap of 1000 took its first visits' points before the loops that
+needed them.
 """
 
 from __future__ import annotations
@@ -150,20 +151,26 @@ class SlamBackend:
 
     # -- bounded node memory (module doc) ----------------------------------------------------------
     def _covered(self, j: int) -> bool:
-        """Whether an older kept node (a previous visit) covers node ``j``'s place by the graph."""
+        """Whether an older kept node (a previous visit) covers node ``j``'s place (:meth:`_covers`)."""
         s = self.settings
         if s.node_cover_xy <= 0 or len(self.kept) < 2:
             return False
-        nodes = self.closer.nodes
         old = np.array(self.kept[:-1])
-        old = old[np.array([nodes[j].travel - nodes[k].travel >= s.loop_min_travel for k in old], dtype=bool)]
-        if old.size == 0:
-            return False
         X = self.closer.graph.pose_array()
-        d = np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1])
-        dyaw = np.abs(se2.wrap(X[old, 2] - X[j, 2]))
-        near = (d <= s.node_cover_xy) & (dyaw <= s.node_cover_yaw)
-        return bool(np.any(self._verified(np.full(int(near.sum()), j), old[near])))
+        near = old[np.hypot(X[old, 0] - X[j, 0], X[old, 1] - X[j, 1]) <= s.node_cover_xy]
+        return bool(np.any(self._covers(near, np.full(near.size, j), X)))
+
+    def _covers(self, older: np.ndarray, newer: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Per pair of nodes already within ``node_cover_xy`` of each other by the graph poses ``X``:
+        whether ``older`` is an earlier visit that covers ``newer``'s place (at least
+        ``loop_min_travel`` back, within ``node_cover_yaw``, and joined to it by a loop,
+        :meth:`_verified`). The one rule of :meth:`_covered` (a new node) and :meth:`_sweep` (all)."""
+        s = self.settings
+        nodes = self.closer.nodes
+        back = np.array([nodes[k].travel for k in newer]) - np.array([nodes[k].travel for k in older])
+        ok = (back >= s.loop_min_travel) & (np.abs(se2.wrap(X[newer, 2] - X[older, 2])) <= s.node_cover_yaw)
+        ok[ok] = self._verified(newer[ok], older[ok])
+        return ok
 
     def _verified(self, new: np.ndarray, old: np.ndarray) -> np.ndarray:
         """Per pair, whether an accepted loop edge joins the two stretches of the trajectory (each
@@ -192,15 +199,12 @@ class SlamBackend:
         if s.node_cover_xy <= 0 or len(self.kept) < 2:
             return
         kept = np.array(self.kept)
-        X = self.closer.graph.pose_array()[kept]
-        travel = np.array([self.closer.nodes[k].travel for k in kept])
-        pairs = cKDTree(X[:, :2]).query_pairs(s.node_cover_xy, output_type="ndarray")
+        X = self.closer.graph.pose_array()
+        pairs = cKDTree(X[kept, :2]).query_pairs(s.node_cover_xy, output_type="ndarray")
         if pairs.shape[0] == 0:
             return
         a, b = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])  # a older
-        ok = (travel[b] - travel[a] >= s.loop_min_travel) & (np.abs(se2.wrap(X[b, 2] - X[a, 2])) <= s.node_cover_yaw)
-        a, b = a[ok], b[ok]
-        ok = self._verified(kept[b], kept[a])
+        ok = self._covers(kept[a], kept[b], X)
         a, b = a[ok], b[ok]
         gone = np.zeros(kept.size, dtype=bool)
         for ia, ib in sorted(zip(a.tolist(), b.tolist()), key=lambda p: p[1]):
