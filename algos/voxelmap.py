@@ -6,15 +6,16 @@ groups points by voxel; no Python dict, no per-point loop.
 
 :class:`VoxelMap` keeps at most ``max_points_per_voxel`` points in each voxel of ``voxel_size`` (the
 first ones that arrived: later points of a full voxel add nothing new at that resolution), and drops
-every point further than ``max_distance`` from the sensor at each update, so its size is bounded by the
-volume of that ball whatever the length of the run; and, with ``max_points``, by a count: a 40 m ball
-at 0.5 m voxels holds millions of points, and an odometry that drifts over laps (no loop closure)
-smears the same walls into new voxels lap after lap, so without the count the map grew by thousands of
-points a minute (247,000 after 30 min) and, with the arrays an update copies, ~200 bytes a point of
-peak memory. Beyond the count the farthest points go first: the ball shrinks for that update. The points are kept sorted by voxel key: the
-existing points are one sorted run, so numpy's stable sort (timsort) of existing + new costs about
-the new points' sort plus one merge. :meth:`VoxelMap.tree` is a ``scipy.spatial.cKDTree`` over all
-map points, rebuilt only when the map changed, used for every correspondence query of a frame.
+every point further than ``max_distance`` from the sensor at each update, so its size is bounded by
+the volume of that ball whatever the length of the run; and, with ``max_points``, by a count: a 40 m
+ball at 0.5 m voxels holds millions of points, and an odometry that drifts over laps (no loop
+closure) smears the same walls into new voxels lap after lap, so without the count the map grew by
+thousands of points a minute (247,000 after 30 min) and, with the arrays an update copies, ~200
+bytes a point of peak memory. Beyond the count the farthest points go first: the ball shrinks for
+that update. The points are kept sorted by voxel key: the existing points are one sorted run, so
+numpy's stable sort (timsort) of existing + new costs about the new points' sort plus one merge.
+:meth:`VoxelMap.tree` is a ``scipy.spatial.cKDTree`` over all map points, rebuilt only when the map
+changed, used for every correspondence query of a frame.
 """
 
 from __future__ import annotations
@@ -99,10 +100,11 @@ class VoxelMap:
         d = self.points - origin
         d2 = np.einsum("ij,ij->i", d, d)
         near = d2 <= self.max_distance ** 2
-        if self.max_points and int(np.count_nonzero(near)) > self.max_points:
+        inside = int(np.count_nonzero(near))
+        if self.max_points and inside > self.max_points:
             nearest = np.zeros(near.size, dtype=bool)
             nearest[np.argpartition(np.where(near, d2, np.inf), self.max_points - 1)[: self.max_points]] = True
-            self.trimmed += int(np.count_nonzero(near)) - self.max_points
+            self.trimmed += inside - self.max_points
             near &= nearest
         if not near.all():
             self.points, self.keys = self.points[near], self.keys[near]
