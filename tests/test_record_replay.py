@@ -127,7 +127,13 @@ def test_live_recording_replays_bit_identically(run_dir: Path) -> None:
     rows_live = _tum_rows(live_folder)
     rows_replay = _tum_rows(Path(summary["map"]["path"]))
     assert len(rows_live) >= 10 and rows_replay[: len(rows_live)] == rows_live
-    assert len(rows_replay) - len(rows_live) <= 2  # the session stops first, the recorder after it
+    # The session stops first, the recorder after it: the replay's extra rows are exactly the scans
+    # recorded after the live session's last pose (how many depends on shutdown timing under load,
+    # so count them rather than bound them).
+    t_last = float(rows_live[-1].split()[0])
+    later = [r.stamp for r in replayed if r.stamp > t_last + 1e-6]
+    extra = [float(ln.split()[0]) for ln in rows_replay[len(rows_live):]]
+    assert len(extra) == len(later) and np.allclose(extra, later, atol=1e-6), (extra, later)
     assert (Path(summary["map"]["path"]) / "map.pgm").is_file()
 
     # Cut at an arbitrary byte (inside a later chunk): readable up to the last complete chunk, and
