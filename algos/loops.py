@@ -133,18 +133,47 @@ class _Pending:
     wide: bool = False  # found by the wide search (its partner is looked for where it says we are)
 
 
+class _ScanLinks:
+    """Per scan: the index of the node it hangs from and its offset from that node, in growing
+    arrays (amortised O(1) append). A list of tuples of small arrays held ~200 B a scan; this holds
+    32 B, as the session's own trajectory does: a 10 Hz LiDAR adds 28 MB a day instead of 170."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._node = np.zeros(capacity, dtype=np.int64)
+        self._off = np.zeros((capacity, 3))
+        self.n = 0
+
+    def append(self, node: int, offset: np.ndarray) -> None:
+        if self.n == self._node.shape[0]:
+            self._node = np.concatenate([self._node, np.zeros_like(self._node)])
+            self._off = np.concatenate([self._off, np.zeros_like(self._off)])
+        self._node[self.n] = node
+        self._off[self.n] = offset
+        self.n += 1
+
+    def arrays(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The node indices ``(N,)`` and offsets ``(N, 3)`` so far (views)."""
+        return self._node[: self.n], self._off[: self.n]
+
+    def __len__(self) -> int:
+        return self.n
+
+
 class LoopCloser:
     """Feed every scan with :meth:`add`; read :meth:`trajectory` / ``counters`` (module doc)."""
 
-    def __init__(self, params: LoopParams, icp: IcpParams) -> None:
+    def __init__(self, params: LoopParams, icp: IcpParams, per_scan: bool = True) -> None:
+        """``per_scan``: keep, for every scan added, the node it hangs from and its offset
+        (:meth:`trajectory`), 32 B a scan. A caller that keeps the poses itself and asks
+        :meth:`correct` (the live worker) passes False, so nothing here grows with the scans."""
         self.params = params
         self.graph = PoseGraph(params.graph)
         w = params.search.window_xy
         self.matcher = Matcher(replace(icp, max_correction_xy=max(icp.max_correction_xy, w),
                                        max_correction_theta=max(icp.max_correction_theta, params.search.window_yaw)))
         self.nodes: List[Node] = []
-        #: per scan: (stamp, node index, offset of the scan from that node in the odom frame)
-        self.scans: List[Tuple[float, int, np.ndarray]] = []
+        #: per scan (``per_scan``): the node it hangs from, and its offset from that node (odom frame)
+        self.scans = _ScanLinks() if per_scan else None
         self.pending: List[_Pending] = []
         self.counters: Dict[str, int] = {"nodes": 0, "loops_tried": 0, "loops_accepted": 0, "loops_rejected": 0,
                                          "correlative": 0, "optimizations": 0, "optimizations_timed_out": 0}
@@ -166,10 +195,12 @@ class LoopCloser:
             last = self.nodes[-1]
             d = se2.between(last.odom, o)
             if math.hypot(d[0], d[1]) < prm.node_distance and abs(d[2]) < prm.node_angle:
-                self.scans.append((stamp, len(self.nodes) - 1, d))
+                if self.scans is not None:
+                    self.scans.append(len(self.nodes) - 1, d)
                 return False
         self._add_node(stamp, o, points)
-        self.scans.append((stamp, len(self.nodes) - 1, np.zeros(3)))
+        if self.scans is not None:
+            self.scans.append(len(self.nodes) - 1, np.zeros(3))
         return True
 
     def _add_node(self, stamp: float, o: np.ndarray, points: np.ndarray) -> None:
@@ -464,12 +495,12 @@ class LoopCloser:
 
     def trajectory(self) -> np.ndarray:
         """Corrected pose of every scan added, in order ``(N, 3)``."""
-        X = self.graph.pose_array()
-        if not self.scans:
+        if self.scans is None:
+            raise RuntimeError("this LoopCloser keeps no per-scan links (per_scan=False): use correct()")
+        if not len(self.scans):
             return np.zeros((0, 3))
-        idx = np.array([s[1] for s in self.scans])
-        off = np.array([s[2] for s in self.scans]).reshape(-1, 3)
-        return se2.compose(X[idx], off)
+        idx, off = self.scans.arrays()
+        return se2.compose(self.graph.pose_array()[idx], off)
 
     def correct(self, stamps: np.ndarray, odom_poses: np.ndarray) -> np.ndarray:
         """Corrected poses ``(N, 3)`` of any odom-frame poses stamped ``stamps``: each is carried by

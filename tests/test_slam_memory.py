@@ -179,3 +179,28 @@ def test_matcher_tables_are_a_bounded_cache_that_changes_no_result() -> None:
     assert runs[0][1]["loops_accepted"] >= 2
     assert runs[4][1] == runs[0][1]
     assert np.array_equal(runs[4][0], runs[0][0])
+
+
+def test_live_backend_keeps_nothing_per_scan_and_corrects_the_same() -> None:
+    """The live worker's back end (``per_scan=False``) keeps no per-scan links: its session keeps the
+    poses and asks the graph to correct them. With monotonic stamps that correction equals the
+    replay's per-scan trajectory, bit for bit; the replay's links take 32 B a scan."""
+    drift = 0.02
+    regs = [reg for reg, _ in laps(2.0, drift_per_m=drift)]
+    replay, live = SlamBackend(slam_settings(), OdometrySettings()), SlamBackend(slam_settings(), OdometrySettings(), per_scan=False)
+    for reg in regs:
+        replay.add(reg)
+        live.add(reg)
+    assert live.closer.scans is None and len(replay.closer.scans) == len(regs)
+    idx, off = replay.closer.scans.arrays()
+    assert idx.nbytes + off.nbytes == 32 * len(regs)
+    assert replay.closer.counters["loops_accepted"] >= 1
+    stamps = np.array([r.stamp for r in regs])
+    odo = np.array([r.pose for r in regs])
+    assert np.array_equal(live.closer.correct(stamps, odo), replay.trajectory())
+    try:
+        live.trajectory()
+    except RuntimeError as e:
+        assert "per_scan" in str(e)
+    else:
+        raise AssertionError("a live back end has no per-scan trajectory")

@@ -77,7 +77,7 @@ class MappingSession:
         self.slam: Optional[SlamWorker] = None
         if app.cfg.slam.enabled:
             slam, odo = app.cfg.slam, app.cfg.odometry
-            self.slam = SlamWorker(lambda: SlamBackend(slam, odo), slam.queue_depth, after_node=self._after_node)
+            self.slam = SlamWorker(lambda: SlamBackend(slam, odo, per_scan=False), slam.queue_depth, after_node=self._after_node)
         #: the scans handed to the map worker lately, (stamp, scan, odometry pose), with the SLAM
         #: back end only: those after a rebuilt grid's newest node go into it again (follow)
         self._recent: Deque[Tuple[float, LaserScan, Pose]] = collections.deque(

@@ -112,10 +112,12 @@ def _compact(scan: LaserScan) -> LaserScan:
 class SlamBackend:
     """Registered scans in, loop closure and the optimised trajectory out (see the module doc)."""
 
-    def __init__(self, slam: SlamSettings, odometry: OdometrySettings) -> None:
+    def __init__(self, slam: SlamSettings, odometry: OdometrySettings, per_scan: bool = True) -> None:
+        """``per_scan``: False for the live worker, whose session keeps every pose itself and asks
+        the graph to correct them (:meth:`snapshot`), so :meth:`trajectory` is not available."""
         self.settings = slam
         self.odometry = odometry
-        self.closer = LoopCloser(loop_params(slam, odometry), icp_params(odometry))
+        self.closer = LoopCloser(loop_params(slam, odometry), icp_params(odometry), per_scan)
         #: per node, its scan for the grid rebuild; None once dropped (module doc: bounded memory)
         self.node_scans: List[Optional[LaserScan]] = []
         #: the nodes that still keep their scan, oldest first
