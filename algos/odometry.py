@@ -14,6 +14,9 @@ moves the pose and the whole recent window rigidly onto the old map, and the map
 This is not loop closure (nothing before the revisit is corrected), but every later pose is tied to
 the first visit of the place, so relations between the two visits stop carrying the drift in between.
 
+With a SLAM back end (:meth:`LaserOdometry.set_map_odom`) the archive is kept in its map frame: keyed
+by a pose drifting metres per lap, every lap was "new places" (issue 16: 81 -> 742 keyframes).
+
 Per keyframe the expensive part (segments, fitted normals, transform into the odom frame) is done
 once, when it is added; a submap change is then a concatenation and one kd-tree build.
 
@@ -174,6 +177,10 @@ class OdometryEstimate:
     reason: str = ""
 
 
+def _moved(kf: Keyframe, c: np.ndarray) -> Keyframe:
+    return Keyframe(kf.stamp, se2.compose(c, kf.pose), transform_table(kf.table, c), kf.index)
+
+
 class LaserOdometry:
     """Stateful odometry; feed scans in time order with :meth:`update`."""
 
@@ -197,6 +204,9 @@ class LaserOdometry:
         self._since_rebuild = 0
         self._snapped = False
         self._ref_rev = False
+        #: the back end's map->odom (None: no back end, the archive is in odom); see set_map_odom
+        self.map_odom: Optional[np.ndarray] = None
+        self._map_epoch = 0  # bumped when map_odom changes (the revisit reference follows it)
         self.snap_matcher = Matcher(replace(self.params.icp, degeneracy_threshold=self.params.revisit_degeneracy))
         #: one iteration from a pose: its score is that pose's (the residuals precede the step)
         self.score_matcher = Matcher(replace(self.params.icp, max_iterations=1, degeneracy_threshold=0.0))
@@ -439,6 +449,8 @@ class LaserOdometry:
         prm = self.params
         if prm.revisit_keyframes <= 0:
             return
+        if self.map_odom is not None:  # archived at its place in the back end's map frame
+            kf = _moved(kf, self.map_odom)
         if self._arch_pos:
             p = np.array(self._arch_pos)
             d2 = (p[:, 0] - kf.pose[0]) ** 2 + (p[:, 1] - kf.pose[1]) ** 2
@@ -461,7 +473,8 @@ class LaserOdometry:
         if prm.revisit_keyframes <= 0 or not self.archive:
             return []
         p = np.array(self._arch_pos)
-        d2 = (p[:, 0] - self.pose[0]) ** 2 + (p[:, 1] - self.pose[1]) ** 2
+        here = self.pose if self.map_odom is None else se2.compose(self.map_odom, self.pose)
+        d2 = (p[:, 0] - here[0]) ** 2 + (p[:, 1] - here[1]) ** 2
         old = np.array(self._arch_idx) <= self.scans - prm.revisit_min_age
         idx = np.flatnonzero((d2 < prm.revisit_radius * prm.revisit_radius) & old)
         if idx.size == 0:
@@ -480,13 +493,13 @@ class LaserOdometry:
         local map consistent and makes it agree with the old one, so the union is then used as the
         map and the estimate stays tied to the first visit (long-range relations stop drifting)."""
         prm = self.params
-        key = tuple(k.index for k in revisit)
+        key = (self._map_epoch,) + tuple(k.index for k in revisit)
         self._kf_since_revisit += 1
         if self._rev_key and self._kf_since_revisit < prm.revisit_every:
             return  # tried a moment ago: the places are nearly the same
         self._kf_since_revisit = 0
         if key != self._rev_key or self._rev_ref is None:
-            self._rev_ref = Reference.from_tables([k.table for k in revisit])
+            self._rev_ref = Reference.from_tables(self._odom_tables(revisit))
             self._rev_key = key
         res = self.snap_matcher.match(self._rev_ref, q, self.pose)
         self.counters["revisit_tries"] = self.counters.get("revisit_tries", 0) + 1
@@ -513,6 +526,24 @@ class LaserOdometry:
         if self._odom_anchor is not None:
             o, e = self._odom_anchor
             self._odom_anchor = (o, se2.compose(corr, e))
+
+    def set_map_odom(self, correction: Optional[Sequence[float]]) -> None:
+        """The back end's map->odom ``(x, y, yaw)`` after a solve (None: its graph is gone). Call between
+        scans. The pose stays continuous in odom (the graph's odometry edges); only the revisit memory
+        follows the graph: the archive counts as map-frame from the start (a graph's first node is at
+        its odom pose, solves keep first visits in place) and goes back to odom on None."""
+        if correction is None and self.map_odom is not None:
+            self.archive = [_moved(k, se2.inverse(self.map_odom)) for k in self.archive]
+            self._arch_pos = [(float(k.pose[0]), float(k.pose[1]), float(k.pose[2])) for k in self.archive]
+        self.map_odom = None if correction is None else np.asarray(correction, dtype=np.float64).reshape(3).copy()
+        self._map_epoch += 1
+        self._rev_ref = None  # and the archive leaves the map until a snap against it is tried, at the next keyframe
+        self._rev_ok, self._kf_since_revisit = False, self.params.revisit_every
+
+    def _odom_tables(self, revisit: List[Keyframe]) -> List[np.ndarray]:
+        """The archived keyframes' tables in odom, where the scan is matched (:meth:`set_map_odom`)."""
+        c = None if self.map_odom is None else se2.inverse(self.map_odom)
+        return [k.table if c is None else transform_table(k.table, c) for k in revisit]
 
     # -- keyframes -------------------------------------------------------------------------------
     def _keyframe_stride(self, pts_all: np.ndarray) -> int:
@@ -557,7 +588,7 @@ class LaserOdometry:
                 or self._since_rebuild >= prm.rebuild_every):
             tables = [k.table for k in self.keyframes]
             if self._rev_ok:
-                tables += [k.table for k in revisit]
+                tables += self._odom_tables(revisit)
             self.reference = Reference.from_tables(tables)
             self._map_version += 1
             self._since_rebuild = 0

@@ -8,8 +8,8 @@ two hooks for status: ``status_providers[name] = fn`` adds a section to ``scout 
 
 Services tasks offer each other are declared fields here, typed by the Protocols of
 :mod:`runtime.services` (or the class): ``mapping`` (set by the mapping task), ``imu_relay`` (set by
-the imu task), ``sim`` (the simulated scenario of the emulators). Each is None until its provider sets
-it; nothing else is attached to an App.
+the imu task), ``odometry_correction`` (set by the odometry task), ``sim`` (the simulated scenario of
+the emulators). Each is None until its provider sets it; nothing else is attached to an App.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from runtime.devices.contract import DeviceType
 from runtime.health import health_loop, snapshot, summary_line
 from runtime.loop import StallProbe, loop_name
 from runtime.sdnotify import Notifier, watchdog_interval
-from runtime.services import DriveDirection, ImuEstimate, ImuRelay, MappingService
+from runtime.services import DriveDirection, ImuEstimate, ImuRelay, MappingService, OdometryCorrection
 from runtime.settings.sections import ScoutConfig
 from runtime.supervisor import ORDER_SERVICE, Supervisor, TaskSpec, TaskState
 
@@ -79,6 +79,8 @@ class App:
         self.mapping: Optional[MappingService] = None
         #: The imu task's republishing state, for the odometry task's deterministic IMU wait.
         self.imu_relay: Optional[ImuRelay] = None
+        #: The 2D odometry task's door for the SLAM back end's map->odom (the mapping session feeds it).
+        self.odometry_correction: Optional[OdometryCorrection] = None
         #: The imu task's estimators, for the IMU devices' calibration commands (stillness, bias, yaw).
         self.imu_estimate: Optional[ImuEstimate] = None
         #: The decision task's travel direction, for the obstacle classifier's sector.

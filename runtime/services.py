@@ -10,7 +10,7 @@ build the task that provides it; a task sets its field in its ``build(app)``.
 
 from __future__ import annotations
 
-from typing import Any, Dict, Optional, Protocol
+from typing import Any, Dict, Optional, Protocol, Sequence
 
 
 class ImuRelay(Protocol):
@@ -19,6 +19,16 @@ class ImuRelay(Protocol):
 
     def settled(self) -> bool:
         """True when every sample the devices published on ``imu`` so far has been republished."""
+        ...
+
+
+class OdometryCorrection(Protocol):
+    """The 2D odometry task's door for the SLAM back end's map->odom (``[slam] feed_odometry``): the
+    odometry keeps its revisit archive in the graph's frame (:mod:`runtime.tasks.odometry`)."""
+
+    def correct(self, map_odom: Optional[Sequence[float]]) -> None:
+        """Take the newest map->odom ``(x, y, yaw)`` (None: the graph is gone); call on the loop, the
+        odometry applies it before its next scan."""
         ...
 
 

@@ -186,6 +186,7 @@ PAIRS = [
         caller={k: "[odometry]'s keyframe-table settings" for k in
                 ("max_segment_length", "normal_window", "max_flatness", "segment_range_factor")},
         settings_only={"enabled": "builds the back end", "queue_depth": "the live worker's queue (runtime.tasks.mapping.live_slam)",
+                       "feed_odometry": "the session hands map->odom to the odometry task (runtime.tasks.mapping.session)",
                        **{k: "node memory and the live grid: the back end around the closer (runtime.tasks.mapping.slam)" for k in
                           ("node_cover_xy", "node_cover_yaw", "max_node_scans", "rebuild_min_shift", "rebuild_min_interval",
                            "node_min_range")}},

@@ -31,7 +31,9 @@ inline here) and the grid follows the graph as it does live (:meth:`SlamBackend.
 into the mapper, later scans at the corrected pose). Then per window also: ``slam_err_m`` /
 ``slam_err_max_m`` (the graph's estimate: the odometry pose composed with map->odom), the nodes
 (``slam_nodes``) and those keeping a scan and loop points (``slam_kept``, ``slam_mb``), loops
-accepted and live rebuilds; ``slam_kept`` joins the verdict's no-growth figures.
+accepted and live rebuilds; ``slam_kept`` joins the verdict's no-growth figures. With ``[slam]
+feed_odometry`` the odometry gets the graph's map->odom after each solve, as the live odometry task
+does (here at once, after the scan whose node was solved; live, before a later scan).
 """
 
 from __future__ import annotations
@@ -113,6 +115,9 @@ class _Rig:
                     lm = slam.live_map(cfg.mapping)
                     if lm is not None:
                         mapper.grid, mapper.map_odom = lm.grid, lm.correction
+                    c = slam.odometry_correction() if cfg.slam.feed_odometry else None
+                    if c is not None:  # live: through the loop to the odometry task, before its next scan
+                        pipe.odometry.set_map_odom(c)
 
             pipe.on_registered.append(follow)
         lid = LakibeamEmulator(world, sc, ("127.0.0.1", 9), frequency=10, resolution=0.25, keep_truth=0, seed=seed,

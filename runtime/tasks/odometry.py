@@ -30,6 +30,12 @@ degenerate directions and keyframe flag, with the scan's ``stamp``/``recv``; the
 as it is (no join by timestamp). A gap of more than ``max_scan_gap`` between scans zeroes the
 constant-velocity model (the motion during the gap is unknown). Control commands:
 ``odometry.status`` and ``odometry.reset`` (forget the map, restart at the origin).
+
+The SLAM back end's map->odom (``[slam] feed_odometry``) comes in through ``app.odometry_correction``
+(:meth:`OdometryRunner.correct`, on the loop: the mapping session hands it over from the SLAM worker's
+thread with ``call_soon_threadsafe``). Only the newest one counts; the matching thread takes it at the
+start of its next scan (:meth:`OdometryRunner.compute`), so it never changes under a running match,
+and the odometry keeps its revisit archive at the graph's places (:meth:`LaserOdometry.set_map_odom`).
 """
 
 from __future__ import annotations
@@ -40,7 +46,9 @@ import logging
 import math
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
 
 from runtime.aio import wait_event
 from runtime.messages import ImuSample, LaserScan
@@ -68,7 +76,8 @@ class OdometryRunner:
         self.pipeline = Pipeline2D(self.cfg, app.cfg.deskew)
         self.device: Optional[str] = self.cfg.scan_device or None
         self.counters: Dict[str, int] = {"scans": 0, "published": 0, "other_devices": 0, "gaps": 0, "imu": 0,
-                                         "resets": 0, "imu_waits": 0, "imu_timeouts": 0}
+                                         "resets": 0, "imu_waits": 0, "imu_timeouts": 0, "corrections": 0,
+                                         "corrections_applied": 0}
         self.last_imu_stamp: Optional[float] = None
         self.last_scan_stamp: Optional[float] = None
         #: IMU samples received but not yet given to the pipeline (see the module doc), oldest first.
@@ -81,11 +90,22 @@ class OdometryRunner:
         self.arrived = asyncio.Event()
         #: While waiting for the IMU to cover a scan: the deadline on ``app.clock``.
         self.waiting_until: Optional[float] = None
+        #: The newest map->odom handed over (:meth:`correct`) with its number, and the number the
+        #: matching thread applied last: one tuple swapped whole, so no update is lost between threads.
+        self._correction: Tuple[int, Optional[np.ndarray]] = (0, None)
+        self._correction_applied = 0
 
     def reset(self) -> None:
         self.pipeline = Pipeline2D(self.cfg, self.app.cfg.deskew)
         self.last_scan_stamp = None
         self.counters["resets"] += 1
+        self._correction_applied = self._correction[0]  # the graph's frame belonged to the odometry before
+
+    def correct(self, map_odom: Optional[Sequence[float]]) -> None:
+        """The SLAM back end's newest map->odom (None: its graph is gone); on the loop."""
+        c = None if map_odom is None else np.array(map_odom, dtype=np.float64).reshape(3)
+        self._correction = (self._correction[0] + 1, c)
+        self.counters["corrections"] += 1
 
     def add_imu(self, msg: Any) -> None:
         """Hold one bias-corrected sample until a scan needs it."""
@@ -115,6 +135,11 @@ class OdometryRunner:
     def compute(self, scan: LaserScan) -> Optional[Any]:
         """The pipeline step (thread-safe with respect to the loop: touches only the pipeline)."""
         self.counters["scans"] += 1
+        n, c = self._correction
+        if n != self._correction_applied:
+            self._correction_applied = n
+            self.pipeline.odometry.set_map_odom(c)
+            self.counters["corrections_applied"] += 1
         if self.last_scan_stamp is not None and scan.stamp - self.last_scan_stamp > self.cfg.max_scan_gap:
             self.pipeline.odometry.twist[:] = 0.0
             self.counters["gaps"] += 1
@@ -305,6 +330,7 @@ def build(app: "App") -> List[TaskSpec]:
     if not app.cfg.odometry.enabled:
         return []
     runner = OdometryRunner(app)
+    app.odometry_correction = runner
     app.status_providers["odometry"] = runner.status
     app.summary_providers["odometry"] = runner.summary
     app.idle_checks.append(runner.idle)

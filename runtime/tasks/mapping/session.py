@@ -19,6 +19,9 @@ The live grid follows the graph too: after a solve that moved the nodes the SLAM
 grid from them on its thread (:meth:`SlamBackend.live_map`, bounded there) and the loop swaps it in
 (:meth:`MappingSession.follow`); scans accepted after its newest node are inserted again at
 corrected poses, and every later scan at its odometry pose composed with the correction (map->odom).
+With ``[slam] feed_odometry`` that correction also goes to the odometry after every solve
+(:meth:`MappingSession._feed_odometry`, through the loop), so its revisit archive stops following its
+drift; a new graph (a new session) hands it None (the new graph's map frame is odom at its start).
 
 All times are ``app.clock()`` (see :class:`runtime.app.App`), so a replay behaves as the live run did.
 """
@@ -33,6 +36,8 @@ import logging
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
+
+import numpy as np
 
 from algos.grid import OccupancyGrid
 from drivers.formats import atomic
@@ -232,6 +237,7 @@ class MappingSession:
             self.builder.map_odom = None
             self._recent.clear()
             self.live_map = None
+            self._feed_odometry(None)
 
     async def _resume(self) -> None:
         assert self.folder is not None
@@ -348,9 +354,21 @@ class MappingSession:
         """On the SLAM worker's thread after each node: a rebuilt grid, when a solve moved the
         nodes, goes to the loop (:meth:`follow`)."""
         lm = backend.live_map(self.cfg)
+        c = backend.odometry_correction() if self.app.cfg.slam.feed_odometry else None
         loop = self._loop
-        if lm is not None and loop is not None and not loop.is_closed():
-            loop.call_soon_threadsafe(self.follow, lm)
+        if loop is not None and not loop.is_closed():
+            if lm is not None:
+                loop.call_soon_threadsafe(self.follow, lm)
+            if c is not None:  # after the old graph's last one: _new_graph's None comes after its reset
+                loop.call_soon_threadsafe(self._feed_odometry, c)
+
+    def _feed_odometry(self, map_odom: Optional[np.ndarray]) -> None:
+        """On the loop: the graph's map->odom to the odometry task (``app.odometry_correction``), which
+        keys its revisit archive by the graph's places (:meth:`LaserOdometry.set_map_odom`)."""
+        door = self.app.odometry_correction
+        if door is not None and self.app.cfg.slam.feed_odometry:
+            door.correct(map_odom)
+            self.counters["odometry_corrections"] += 1
 
     def follow(self, lm: LiveMap) -> None:
         """Swap in the grid the SLAM worker rebuilt from the corrected nodes: it becomes the live

@@ -127,6 +127,7 @@ class SlamBackend:
         self._live_correction = np.zeros(3)
         self._live_stamp = -np.inf
         self._solves_handled = 0
+        self._solves_fed = 0  # the solves whose map->odom the odometry was given (odometry_correction)
         self.rebuilds = 0
         self.rebuild_s_max = 0.0
 
@@ -239,6 +240,16 @@ class SlamBackend:
         if not self.closer.nodes:
             return np.zeros(3)
         return se2.compose(self.closer.graph.poses[-1], se2.inverse(self.closer.nodes[-1].odom))
+
+    def odometry_correction(self) -> Optional[np.ndarray]:
+        """map->odom for the odometry (:meth:`algos.odometry.LaserOdometry.set_map_odom`, ``[slam]
+        feed_odometry``) when there was a solve since the last call, else None. Only once the graph
+        holds a loop: before that its poses are the odometry's chained, map = odom."""
+        solves = self.closer.counters["optimizations"]
+        if solves == self._solves_fed or not self.closer.graph.loop_count():
+            return None
+        self._solves_fed = solves
+        return self.correction()
 
     def live_map(self, mapping: MappingSettings) -> Optional[LiveMap]:
         """After a solve that moved a node at least ``rebuild_min_shift`` from where the live grid
