@@ -26,6 +26,17 @@ from runtime.sim.scenario import build_scenario
 from tests import product_params as pp
 
 
+def scan_points(sc, angles: np.ndarray, t: float, rng: np.random.Generator):
+    """The truth pose at ``t``, the ranges and the body-frame points (NaN rows: no return) of a
+    ray-cast scan of the simulated world with 5 mm range noise."""
+    x, y, yaw = sc.pose_at(t)
+    r = sc.world.raycast((x, y), angles + yaw, 30.0)
+    r = r + rng.normal(0.0, 0.005, r.shape)
+    pts = np.column_stack([r * np.cos(angles), r * np.sin(angles)])
+    pts[~np.isfinite(r)] = np.nan
+    return (x, y, yaw), r, pts
+
+
 def _laps(laps: int, stride: float = 0.25):
     sc = build_scenario(SimSettings(motion="rover", seed=0, loop_motion=True), t0=0.0)
     lap = sc.trajectory.duration
@@ -39,11 +50,7 @@ def _laps(laps: int, stride: float = 0.25):
     n = int(round(lap / stride))
     for k in range(laps * n):
         t = k * stride
-        x, y, yaw = sc.pose_at(t)
-        r = sc.world.raycast((x, y), angles + yaw, 30.0)
-        r = r + rng.normal(0.0, 0.005, r.shape)
-        pts = np.column_stack([r * np.cos(angles), r * np.sin(angles)])
-        pts[~np.isfinite(r)] = np.nan
+        (x, y, _), r, pts = scan_points(sc, angles, t, rng)
         est = od.update(100.0 + t, pts)
         if k % 3 == 0:
             grid.integrate(est.pose, r, angles, stamp=t)

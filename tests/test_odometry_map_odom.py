@@ -24,6 +24,7 @@ from runtime.pipeline2d import odometry_params
 from runtime.settings.odometry import OdometrySettings
 from runtime.settings.sim import SimSettings
 from runtime.sim.scenario import build_scenario
+from tests.test_odometry_bounded import scan_points
 from tests.test_odometry_revisit import _drift
 
 #: drift put in at each lap's end: far beyond [odometry] revisit_radius, so nothing of the first lap is
@@ -46,11 +47,7 @@ def _laps(laps: int, feed: bool, stride: float = 0.25) -> Tuple[List[int], float
     n = int(round(lap / stride))
     for k in range(laps * n):
         t = k * stride
-        x, y, yaw = sc.pose_at(t)
-        r = sc.world.raycast((x, y), angles + yaw, 30.0)
-        r = r + rng.normal(0.0, 0.005, r.shape)
-        pts = np.column_stack([r * np.cos(angles), r * np.sin(angles)])
-        pts[~np.isfinite(r)] = np.nan
+        (x, y, _), _, pts = scan_points(sc, angles, t, rng)
         est = od.update(100.0 + t, pts)
         if k >= (laps - 1) * n:
             m = est.pose if od.map_odom is None else se2.compose(od.map_odom, est.pose)

@@ -206,6 +206,8 @@ class OdometryRunner:
     def status(self) -> Dict[str, Any]:
         out: Dict[str, Any] = {"device": self.device, "task": dict(self.counters)}
         out.update(self.pipeline.status())
+        c = self.pipeline.odometry.map_odom  # the revisit archive's frame ([slam] feed_odometry)
+        out["map_odom"] = None if c is None else [round(float(v), 4) for v in c]
         return out
 
     def summary(self) -> str:
