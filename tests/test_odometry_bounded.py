@@ -37,17 +37,20 @@ def scan_points(sc, angles: np.ndarray, t: float, rng: np.random.Generator):
     return (x, y, yaw), r, pts
 
 
-def _laps(laps: int, stride: float = 0.25):
+def rover_course(stride: float):
+    """The simulated rover's looping drive: the scenario, the beam angles (1 degree), the noise
+    generator, scans per lap at ``stride`` s, and an odometry at the drive's start (default settings)."""
     sc = build_scenario(SimSettings(motion="rover", seed=0, loop_motion=True), t0=0.0)
-    lap = sc.trajectory.duration
     angles = np.radians(np.arange(-135.0, 135.0, 1.0))
-    rng = np.random.default_rng(0)
-    x0 = sc.pose_at(0.0)
-    od = LaserOdometry(odometry_params(OdometrySettings()), initial_pose=x0)
+    od = LaserOdometry(odometry_params(OdometrySettings()), initial_pose=sc.pose_at(0.0))
+    return sc, angles, np.random.default_rng(0), int(round(sc.trajectory.duration / stride)), od
+
+
+def _laps(laps: int, stride: float = 0.25):
+    sc, angles, rng, n, od = rover_course(stride)
     grid = OccupancyGrid(pp.grid(max_range=20.0))
     sizes = []
     worst = 0.0
-    n = int(round(lap / stride))
     for k in range(laps * n):
         t = k * stride
         (x, y, _), r, pts = scan_points(sc, angles, t, rng)

@@ -20,11 +20,8 @@ import numpy as np
 
 from algos import se2
 from algos.odometry import LaserOdometry
-from runtime.pipeline2d import odometry_params
 from runtime.settings.odometry import OdometrySettings
-from runtime.settings.sim import SimSettings
-from runtime.sim.scenario import build_scenario
-from tests.test_odometry_bounded import scan_points
+from tests.test_odometry_bounded import rover_course, scan_points
 from tests.test_odometry_revisit import _drift
 
 #: drift put in at each lap's end: far beyond [odometry] revisit_radius, so nothing of the first lap is
@@ -36,21 +33,17 @@ def _laps(laps: int, feed: bool, stride: float = 0.25) -> Tuple[List[int], float
     """Drive ``laps`` laps, drifting after each; with ``feed`` the odometry gets map->odom after each
     drift. Returns the archive size at each lap's end, the worst error of the map-frame estimate
     (map->odom composed with the pose) in the last lap, and the odometry."""
-    sc = build_scenario(SimSettings(motion="rover", seed=0, loop_motion=True), t0=0.0)
-    lap = sc.trajectory.duration
-    angles = np.radians(np.arange(-135.0, 135.0, 1.0))
-    rng = np.random.default_rng(0)
-    od = LaserOdometry(odometry_params(OdometrySettings()), initial_pose=sc.pose_at(0.0))
+    sc, angles, rng, n, od = rover_course(stride)
     drift = np.zeros(3)  # odom <- map: where the odometry believes it is, from where it is
     sizes: List[int] = []
     worst = 0.0
-    n = int(round(lap / stride))
     for k in range(laps * n):
         t = k * stride
         (x, y, _), _, pts = scan_points(sc, angles, t, rng)
         est = od.update(100.0 + t, pts)
         if k >= (laps - 1) * n:
-            m = est.pose if od.map_odom is None else se2.compose(od.map_odom, est.pose)
+            c = getattr(od, "map_odom", None)  # (the control runs on the odometry before the feedback too)
+            m = est.pose if c is None else se2.compose(c, est.pose)
             worst = max(worst, math.hypot(m[0] - x, m[1] - y))
         if (k + 1) % n == 0:
             sizes.append(len(od.archive))
