@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -53,6 +53,10 @@ class FrontEndParams:
     #: ... plus this per metre it lies farther from the prior than the plain result does (see
     #: :func:`prefer_correlative`: in a corridor every position along it scores alike)
     margin_per_m: float
+    #: a refined correlative result farther from the prior than ``doubt_correction_xy`` (or turned
+    #: more than ``doubt_correction_yaw``) must explain at least this much of the scan (0 = no such
+    #: test; see :func:`prefer_correlative`)
+    jump_score: float
     #: the correlative search's best must score at least this (grid score, 0..1) to be refined
     min_search_score: float
     #: only scan points nearer than this (m) enter the search (0 = all): far points make the yaw
@@ -66,11 +70,21 @@ class FrontEndParams:
     gap: float
     gap_window_xy: float
     gap_window_yaw: float
+    #: recovery (0 = off): after a scan whose match was rejected (its pose is the prior's, coasted
+    #: on the constant-velocity model), the next match is always doubted and searched in this wider
+    #: window around its guess (the yaw window per rejected scan of the run; see :func:`search_window`)
+    recover_window_xy: float
+    recover_window_yaw: float
+    #: (with recovery on, the twist of the constant-velocity model after such a run is the mean
+    #: motion since the last accepted match: see ``LaserOdometry.update``)
 
 
-def doubtful(res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm: FrontEndParams) -> bool:
-    """Is the ICP result ``res`` (from ``guess``; ``pose`` is the previous scan's) doubtful?"""
-    if after_gap(dt, prm):
+def doubtful(
+    res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm: FrontEndParams, failed_run: int = 0,
+) -> bool:
+    """Is the ICP result ``res`` (from ``guess``; ``pose`` is the previous scan's, ``failed_run`` the
+    rejected matches just before it) doubtful?"""
+    if search_window(dt, failed_run, prm) is not None:
         return True
     if not res.ok or res.score < prm.doubt_score:
         return True
@@ -87,7 +101,7 @@ def doubtful(res: IcpResult, guess: np.ndarray, pose: np.ndarray, dt: float, prm
 
 
 def prefer_correlative(
-    plain: IcpResult, corr: IcpResult, prior: np.ndarray, gap: bool, prm: FrontEndParams,
+    plain: IcpResult, corr: IcpResult, prior: np.ndarray, wide: bool, prm: FrontEndParams,
 ) -> bool:
     """Does the ICP result refined from the correlative search (``corr``) replace the plain one?
 
@@ -97,14 +111,26 @@ def prefer_correlative(
     the scan alike, so the search's best is anywhere in its window and wins or loses by noise. A
     win by 0.02 that moved the pose 0.28 m back along the corridor was kept, the constant-velocity
     model then carried that jump on as a velocity, and the estimate ended 3 m short. A genuine
-    miss of the prior (a fast turn) gains far more than such a margin. After a gap the prior is
-    no position at all (the search is centred on the last pose), so only ``margin`` applies."""
+    miss of the prior (a fast turn) gains far more than such a margin. In a wider window (``wide``:
+    after a gap, where the search is centred on the last pose, or in a recovery, see
+    :func:`search_window`) the prior is no position at all, so only ``margin`` applies.
+
+    With ``jump_score``: a result that moved the prior by more than the doubt thresholds must
+    also explain at least that much of the scan. Why (fr-clinic, laser only): where a turn into a
+    corridor leaves little overlap, the search's best in its window explains a third of the scan
+    at a pose 0.5 m and 8 deg off the truth (the robot went straight on), and keeping it both puts a
+    keyframe there and makes the next guesses carry the jump on as a velocity; coasting on the
+    prior for that scan was right. Not in a wider window either."""
     if not corr.ok:
         return False
+    if prm.jump_score > 0.0 and not wide and corr.score < prm.jump_score:
+        dj = se2.between(prior, corr.pose)
+        if math.hypot(dj[0], dj[1]) > prm.doubt_correction_xy or abs(dj[2]) > prm.doubt_correction_yaw:
+            return False
     if not plain.ok:
         return True
     need = prm.margin
-    if not gap and prm.margin_per_m > 0.0:
+    if not wide and prm.margin_per_m > 0.0:
         dc = se2.between(prior, corr.pose)
         dp = se2.between(prior, plain.pose)
         need += prm.margin_per_m * max(0.0, math.hypot(dc[0], dc[1]) - math.hypot(dp[0], dp[1]))
@@ -116,6 +142,24 @@ def after_gap(dt: float, prm: FrontEndParams) -> bool:
     return prm.gap > 0.0 and dt > prm.gap
 
 
+def search_window(dt: float, failed_run: int, prm: FrontEndParams) -> Optional[Tuple[float, float]]:
+    """The (xy, yaw) half-widths of a wider search than the normal one, or None.
+
+    After a gap: ``gap_window_*``. After ``failed_run`` > 0 rejected matches, with recovery on:
+    ``recover_window_*``. Why (the hospital log, fr-clinic, laser only): scans 0.6 s apart and a
+    turn into a corridor leave a few scans with too little overlap for any match; the pose coasts
+    on the constant-velocity model through them, and the turn it missed (15-20 deg) is beyond the
+    normal window by the time the scans overlap the map again. Searching that wider window once
+    the match is possible brings the pose back before a keyframe is laid at the wrong one. The yaw
+    window grows by ``recover_window_yaw`` per rejected scan (up to a half turn): the scans fail
+    *because* the robot turns (15-20 deg per scan there), so the turn missed grows with the run."""
+    if after_gap(dt, prm):
+        return prm.gap_window_xy, prm.gap_window_yaw
+    if failed_run > 0 and prm.recover_window_xy > 0.0 and prm.recover_window_yaw > 0.0:
+        return prm.recover_window_xy, min(math.pi, prm.recover_window_yaw * failed_run)
+    return None
+
+
 class CorrelativeSearch:
     """The search against one local map, its score grid cached until the map changes."""
 
@@ -125,18 +169,20 @@ class CorrelativeSearch:
         self._grid: Optional[correlative.ScoreGrid] = None
 
     def search(
-        self, map_points: np.ndarray, key: int, q: np.ndarray, guess: np.ndarray, gap: bool = False,
+        self, map_points: np.ndarray, key: int, q: np.ndarray, guess: np.ndarray,
+        window: Optional[Tuple[float, float]] = None,
     ) -> correlative.CorrelativeResult:
-        """Best pose of ``q`` (scan frame) on ``map_points`` (odom frame) around ``guess`` (the gap
-        window when ``gap``); ``key`` identifies the map (a new key rebuilds the grid)."""
+        """Best pose of ``q`` (scan frame) on ``map_points`` (odom frame) around ``guess`` (in the
+        (xy, yaw) ``window`` when given, see :func:`search_window`); ``key`` identifies the map (a
+        new key rebuilds the grid)."""
         prm = self.params
         s = prm.search
         if self._grid is None or key != self._key:
-            margin = max(s.window_xy, prm.gap_window_xy) + 1.0
+            margin = max(s.window_xy, prm.gap_window_xy, prm.recover_window_xy) + 1.0
             self._grid = correlative.ScoreGrid(map_points, s.resolution, margin, s.levels)
             self._key = key
-        if gap:
-            s = replace(s, window_xy=prm.gap_window_xy, window_yaw=prm.gap_window_yaw)
+        if window is not None:
+            s = replace(s, window_xy=window[0], window_yaw=window[1])
         pts = q
         if prm.search_range > 0.0:
             near = np.hypot(q[:, 0], q[:, 1]) < prm.search_range
@@ -145,4 +191,4 @@ class CorrelativeSearch:
         return correlative.match(map_points, pts, guess, s, grid=self._grid)
 
 
-__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful", "prefer_correlative"]
+__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful", "prefer_correlative", "search_window"]

@@ -95,6 +95,9 @@ class LoopParams:
     loop_max_chi2: float
     drift_xy_per_m: float
     drift_yaw_per_m: float
+    #: a scan whose front-end match failed (its pose is the prior's) counts as this much more travel
+    #: for the drift gate and its odometry edge (0 = no such term; see :meth:`LoopCloser.add`)
+    drift_unmatched_m: float
     correlative_min_score: float
     #: wide search (see the module doc): at every k-th node whose local search found nothing (0 = off)
     loop_global_every: int
@@ -119,6 +122,9 @@ class Node:
     odom: np.ndarray
     travel: float
     points: np.ndarray  # ordered (N, 2) float32, body frame, NaN rows for no return
+    #: travel plus the doubt (m, see :meth:`LoopCloser.add`) of every scan up to this node: the
+    #: distance the drift gate and the odometry edges count (equal to ``travel`` without doubts)
+    drift: float = 0.0
     table: Optional[np.ndarray] = None  # body-frame reference table (built on first use)
 
 
@@ -153,15 +159,25 @@ class LoopCloser:
         self._since_opt = 0
         self._dirty = False
         self._wide_cursor = -1
+        self._doubt = 0.0  # doubt (m) of the scans since the last node (add)
         #: the nodes holding a matcher table, least recently used first (``_table``)
         self._tables: "OrderedDict[int, Node]" = OrderedDict()
 
     # -- input -------------------------------------------------------------------------------------
-    def add(self, stamp: float, odom_pose: Sequence[float], points: np.ndarray) -> bool:
+    def add(self, stamp: float, odom_pose: Sequence[float], points: np.ndarray, matched: bool = True) -> bool:
         """One scan: its front-end pose (odom) and its ordered points (body frame, NaN rows for no
-        return). Returns True when it became a node."""
+        return); ``matched`` False when the front end's match failed. Returns True when it became a node.
+
+        A failed match adds ``drift_unmatched_m`` to the distance the odometry edge into the next
+        node counts (its sigma, and the drift the gate expects across it). Why: a laser-only front
+        end does not drift per metre so much as jump where it could not match (the hospital log:
+        a turn into a corridor coasted on the constant-velocity model, 20 deg missed at once); the
+        per-metre gate rejected the loops that would correct such a jump (3 of 606 accepted), and
+        the solve spread what it accepted over the whole chain instead of putting it at the jump."""
         prm = self.params
         o = np.asarray(odom_pose, dtype=np.float64)
+        if not matched:
+            self._doubt += prm.drift_unmatched_m
         if self.nodes:
             last = self.nodes[-1]
             d = se2.between(last.odom, o)
@@ -177,6 +193,7 @@ class LoopCloser:
         pts = np.asarray(points, dtype=np.float32)
         if prm.node_max_points > 0 and pts.shape[0] > prm.node_max_points:
             pts = pts[:: -(-pts.shape[0] // prm.node_max_points)]
+        doubt, self._doubt = self._doubt, 0.0
         if not self.nodes:
             self.nodes.append(Node(stamp, o.copy(), 0.0, pts))
             self.graph.add_node(o)
@@ -185,10 +202,10 @@ class LoopCloser:
         prev = self.nodes[-1]
         z = se2.between(prev.odom, o)
         dist = math.hypot(z[0], z[1])
-        self.nodes.append(Node(stamp, o.copy(), prev.travel + dist, pts))
+        self.nodes.append(Node(stamp, o.copy(), prev.travel + dist, pts, drift=prev.drift + dist + doubt))
         j = self.graph.add_node(se2.compose(self.graph.poses[-1], z))
-        sxy = prm.edge_sigma_xy + prm.edge_sigma_xy_rel * dist
-        syaw = prm.edge_sigma_yaw + prm.edge_sigma_yaw_rel * abs(z[2])
+        sxy = prm.edge_sigma_xy + prm.edge_sigma_xy_rel * dist + prm.drift_xy_per_m * doubt
+        syaw = prm.edge_sigma_yaw + prm.edge_sigma_yaw_rel * abs(z[2]) + prm.drift_yaw_per_m * doubt
         self.graph.add_edge(j - 1, j, z, np.diag([1 / sxy ** 2, 1 / sxy ** 2, 1 / syaw ** 2]))
         self.counters["nodes"] = len(self.nodes)
         self._since_opt += 1
@@ -399,7 +416,7 @@ class LoopCloser:
 
     def graph_distance(self, i: int, j: int) -> float:
         """The travel whose drift the graph's estimate of nodes ``i`` and ``j`` can still carry: the
-        shortest path between them, an odometry edge counting its length and a loop edge that the
+        shortest path between them, an odometry edge counting its length (plus its scans' doubt, :meth:`add`) and a loop edge that the
         estimate satisfies (``χ²`` by its own information within ``loop_max_chi2``) counting ``loop_sigma_xy /
         drift_xy_per_m`` (the travel whose drift equals a loop's own uncertainty).
 
@@ -411,7 +428,7 @@ class LoopCloser:
         g = self.graph
         n = len(g.poses)
         ei, ej = np.array(g.ei, dtype=np.int64), np.array(g.ej, dtype=np.int64)
-        travel = np.array([nd.travel for nd in self.nodes])
+        travel = np.array([nd.drift for nd in self.nodes])
         w = np.abs(travel[ej] - travel[ei]) + 1e-6
         loop = np.array(g.ekind) == LOOP
         if np.any(loop):
@@ -436,7 +453,7 @@ class LoopCloser:
 
     def _accept(self, c: _Pending) -> None:
         prm = self.params
-        dist = self.nodes[c.node_j].travel - self.nodes[c.node_i].travel
+        dist = self.nodes[c.node_j].drift - self.nodes[c.node_i].drift
         gate = gate_information(c.info, dist, prm.drift_xy_per_m, prm.drift_yaw_per_m)
         self.graph.add_edge(c.node_i, c.node_j, c.z, c.info, kind=LOOP, gate_information=gate)
         self.counters["loops_accepted"] += 1

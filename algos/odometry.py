@@ -36,7 +36,7 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
-from algos.frontend import CorrelativeSearch, FrontEndParams, after_gap, doubtful, prefer_correlative
+from algos.frontend import CorrelativeSearch, FrontEndParams, after_gap, doubtful, prefer_correlative, search_window
 from algos.icp import IcpParams, IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -187,6 +187,7 @@ class LaserOdometry:
         self.reference: Optional[Reference] = None
         self._since_keyframe = 0
         self._failed_run = 0
+        self._last_match: Optional[Tuple[float, np.ndarray]] = None  # (stamp, pose) of the last accepted match
         self.archive: List[Keyframe] = []
         self._arch_pos: List[Tuple[float, float, float]] = []
         self._arch_idx: List[int] = []
@@ -265,6 +266,18 @@ class LaserOdometry:
             self.counters["twist_capped"] = self.counters.get("twist_capped", 0) + 1
         return twist
 
+    def _twist_anchor(self, matched: bool) -> Tuple[float, np.ndarray]:
+        """(stamp, pose) the new twist is measured from: the previous scan's; with the front end's
+        recovery on, a match after rejected ones measures from the last accepted match. Why: the
+        rejected scans' poses are the prior's, so the last interval would hold the whole correction
+        of the coasted run, and the next guess would turn (or move) by it once more."""
+        assert self.stamp is not None
+        fe = self.params.frontend
+        if (matched and self._failed_run > 0 and self._last_match is not None and fe.enabled
+                and fe.recover_window_xy > 0.0 and fe.recover_window_yaw > 0.0):
+            return self._last_match
+        return self.stamp, self.pose
+
     def _distinct(self, a: np.ndarray, b: np.ndarray) -> bool:
         prm = self.params
         d = se2.between(a, b)
@@ -324,20 +337,23 @@ class LaserOdometry:
         better by ``frontend.margin`` (counted: doubts, searches refined, results kept)."""
         fe = self.params.frontend
         dt = stamp - self.stamp if self.stamp is not None else 0.0
-        if not doubtful(res, guess, self.pose, dt, fe):
+        if not doubtful(res, guess, self.pose, dt, fe, self._failed_run):
             return res, prior, runs
         self.counters["frontend_doubts"] += 1
         ref = self.reference
         assert ref is not None
         gap = after_gap(dt, fe)
-        c = self.searcher.search(ref.points, self._map_version, q, self.pose if gap else guess, gap)
+        window = search_window(dt, self._failed_run, fe)
+        if window is not None and not gap:
+            self.counters["frontend_recoveries"] = self.counters.get("frontend_recoveries", 0) + 1
+        c = self.searcher.search(ref.points, self._map_version, q, self.pose if gap else guess, window)
         if c.score < fe.min_search_score:
             return res, prior, runs
         self.counters["frontend_searches"] += 1
         r = self.matcher.match(ref, q, c.pose)
         runs += 1
         self.last_hypotheses.append(("correlative", r.score, r.ok, r.reason))
-        if prefer_correlative(res, r, guess, gap, fe):
+        if prefer_correlative(res, r, guess, window is not None, fe):
             self.counters["frontend_kept"] += 1
             return r, "correlative", runs
         return res, prior, runs
@@ -400,11 +416,14 @@ class LaserOdometry:
                 matched = False
                 reason = res.reason
         if self.stamp is not None:
-            dt = stamp - self.stamp
+            a_stamp, a_pose = self._twist_anchor(matched)
+            dt = stamp - a_stamp
             if dt >= max(prm.min_twist_dt, 1e-6):
-                self.twist = self._bounded(se2.log(se2.between(self.pose, pose)) / dt)
+                self.twist = self._bounded(se2.log(se2.between(a_pose, pose)) / dt)
         self.pose = np.asarray(pose, dtype=np.float64)
         self.stamp = stamp
+        if matched:
+            self._last_match = (stamp, self.pose.copy())
         if odom_pose is not None:
             o = np.asarray(odom_pose, dtype=np.float64)
             if self._odom_anchor is None or not np.array_equal(o, self._odom_anchor[0]):

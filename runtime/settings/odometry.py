@@ -244,6 +244,11 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
         doc("... plus this much per metre it lies farther from the prior than the plain match (in a corridor "
             "every position along it scores alike; 0 = no such term)", "1/m", ge=0),
     ] = 0.0
+    frontend_jump_score: Annotated[
+        float,
+        doc("a refined correlative match farther from the prior than the doubt thresholds must explain at "
+            "least this much of its points, or the plain match is kept (0 = no such test)", ge=0, le=1),
+    ] = 0.0
     frontend_min_search_score: Annotated[
         float, doc("the correlative search's best must score at least this to be refined", ge=0, le=1)
     ] = 0.3
@@ -274,6 +279,15 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     frontend_gap_window_yaw: Annotated[
         float, doc("correlative search after a gap: +- this turn", "rad", gt=0, le=math.pi)
     ] = math.pi
+    frontend_recover_window_xy: Annotated[
+        float,
+        doc("after a rejected match (the pose coasted on the prior) the next match is always searched in "
+            "+- this around its guess, and the twist is re-measured from the last accepted match (0 = off)",
+            "m", ge=0),
+    ] = 0.0
+    frontend_recover_window_yaw: Annotated[
+        float, doc("... and +- this turn per rejected match in the run, up to a half turn (0 = off)", "rad", ge=0, le=math.pi)
+    ] = 0.0
     publish_topic: Annotated[
         str, doc("topic of the RegisteredScan messages (deskewed scan + pose, one per scan)", min_length=1)
     ] = "scan.registered"

@@ -45,6 +45,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_max_chi2: Annotated[float, doc("a loop's correction is at most this chi2 against the drift_*_per_m expected between its nodes through the graph (0 = off: the odometry's drift is not known to follow that law, e.g. laser only)", ge=0)] = 0.0
     drift_xy_per_m: Annotated[float, doc("expected odometry drift per metre (the kernel's gate)", gt=0)] = 0.03
     drift_yaw_per_m: Annotated[float, doc("expected yaw drift per metre (the kernel's gate)", "rad", gt=0)] = 0.005
+    drift_unmatched_m: Annotated[float, doc("a scan whose front-end match failed (pose from the prior) counts as this much more travel for the drift gate and its odometry edge's sigma (0 = none: a laser-only front end jumps there rather than drifting)", "m", ge=0)] = 0.0
     correlative_min_score: Annotated[float, doc("the correlative search's best must score at least this", ge=0, le=1)] = 0.4
     loop_global_every: Annotated[int, doc("wide search at every k-th node whose local search found nothing (0 = off)", ge=0)] = 0
     loop_global_max_radius: Annotated[float, doc("wide search: candidates out to this (the radius law of loop_radius, this cap)", "m", gt=0)] = 50.0

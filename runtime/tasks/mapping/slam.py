@@ -133,7 +133,7 @@ class SlamBackend:
     def add(self, reg: RegisteredScan) -> bool:
         """One registered scan; True when it became a node (then memory is bounded again)."""
         pts = scan_to_points(reg.scan, max(self.odometry.min_range, self.settings.node_min_range), self.odometry.max_range)
-        if not self.closer.add(reg.stamp, reg.pose, pts):
+        if not self.closer.add(reg.stamp, reg.pose, pts, reg.matched):
             return False
         j = len(self.node_scans)
         self.node_scans.append(_compact(reg.scan))

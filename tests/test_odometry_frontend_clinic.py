@@ -1,0 +1,72 @@
+"""The laser-only front end on the hospital log (fr-clinic, issue 16): a doubtful jump refused,
+and the pose recovered after a run of rejected matches.
+
+ROBOTLASER1 records [630, 700) of fr-clinic (log time 488-531 s after the start, scans 0.6 s apart):
+the robot drives down a corridor at 0.35 m/s and turns by 20 deg into another (records 654-656),
+where for a few scans the laser overlaps the map too little for any match. Before this test (the
+profile ``config/carmen-laser.toml`` of 2026-12-20), at record 654 the correlative search's best,
+refined by ICP, explained 31 % of the scan at a pose 0.47 m and 8 deg off the constant-velocity
+guess (the robot went straight on) and won over the plain match (15 %). It was kept, the next
+guesses carried the jump on as a velocity (8 deg and 0.7 m a scan), every match failed, and after
+five a keyframe was laid at the coasted pose: the 21 relations inside the slice were 0.82 m /
+10.8 deg (mean). With ``frontend_jump_score`` (such a jump must explain 40 % of the scan) the scan
+coasts instead; with the recovery window (``frontend_recover_window_*``) the first scan that
+overlaps the map again is searched wide enough to find the 20 deg turn the coasting missed:
+0.245 m / 4.8 deg (the turn's own scans keep their coasted poses: 20 deg in the relations that end
+there). Either alone: jump test 0.40 m / 4.8 deg, recovery 0.94 m / 10.9 deg. About 1 s per run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from algos.metrics import relation_metric, relations_within
+from runtime import config as config_mod
+from runtime.commands.eval import load_relations
+from runtime.pipeline2d import Pipeline2D
+from runtime.replay_inputs import CarmenFormat
+from drivers.formats.carmen import open_text
+from tests.conftest import REPO
+
+CLINIC_TURN = (630, 700)
+BOUND_M = 0.35
+BOUND_DEG = 6.5
+
+
+def _clinic_slice(shared: Path, out: Path, first: int, end: int) -> Path:
+    """The header (comments, PARAM) and the ROBOTLASER1 records ``first`` .. ``end - 1`` of fr-clinic."""
+    keep, n = [], 0
+    with open_text(shared / "carmen" / "fr-clinic_robotlaser.clf.bz2") as f:
+        for line in f:
+            if line.startswith(("#", "PARAM")):
+                keep.append(line)
+            elif line.startswith("ROBOTLASER1"):
+                if first <= n < end:
+                    keep.append(line)
+                n += 1
+                if n >= end:
+                    break
+    out.write_text("".join(keep))
+    return out
+
+
+def test_laser_only_clinic_turn_slice_recovers(shared_data: Path, tmp_path: Path) -> None:
+    log = _clinic_slice(shared_data, tmp_path / "clinic-turn.clf", *CLINIC_TURN)
+    cfg = config_mod.load(REPO / "config" / "carmen-laser.toml")
+    pipe = Pipeline2D(cfg.odometry, cfg.deskew)
+    stamps, poses = [], []
+    for item in CarmenFormat().open(log, cfg):
+        pe = pipe.process(item.scan, item.odom_pose)
+        assert pe is not None
+        stamps.append(item.scan.stamp)
+        poses.append(pe.pose)
+    st, P = np.array(stamps), np.array(poses)
+    assert st.shape[0] == CLINIC_TURN[1] - CLINIC_TURN[0]
+    rel = relations_within(load_relations(str(shared_data / "carmen" / "fr-clinic.relations")), st[0], st[-1])
+    m = relation_metric(st, P, rel)
+    assert m["matched"] == len(rel) == 21
+    assert m["trans_abs_m"]["mean"] < BOUND_M, m["trans_abs_m"]
+    assert m["rot_abs_deg"]["mean"] < BOUND_DEG, m["rot_abs_deg"]
+    assert pipe.odometry.counters.get("frontend_recoveries", 0) > 0
