@@ -75,6 +75,11 @@ class FrontEndParams:
     #: window around its guess (the yaw window per rejected scan of the run; see :func:`search_window`)
     recover_window_xy: float
     recover_window_yaw: float
+    #: while matches are rejected, the constant-velocity turn rate is multiplied by this per scan (1 =
+    #: held). Why (fr-clinic, laser only): the scans of a turn are the ones that fail, and a turn rate
+    #: held through 30 failed scans after the robot had stopped turning spun the estimate by 360 deg;
+    #: a turn lasts seconds, and the recovery search finds what the fading rate leaves out
+    coast_turn_decay: float
     #: (with recovery on, the twist of the constant-velocity model after such a run is the mean
     #: motion since the last accepted match: see ``LaserOdometry.update``)
 

@@ -420,6 +420,9 @@ class LaserOdometry:
             dt = stamp - a_stamp
             if dt >= max(prm.min_twist_dt, 1e-6):
                 self.twist = self._bounded(se2.log(se2.between(a_pose, pose)) / dt)
+            if not matched and prm.frontend.enabled and prm.frontend.coast_turn_decay < 1.0:
+                # a coasted turn fades (see FrontEndParams.coast_turn_decay)
+                self.twist = np.array([self.twist[0], self.twist[1], self.twist[2] * prm.frontend.coast_turn_decay])
         self.pose = np.asarray(pose, dtype=np.float64)
         self.stamp = stamp
         if matched:

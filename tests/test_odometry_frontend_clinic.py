@@ -18,17 +18,21 @@ there). Either alone: jump test 0.40 m / 4.8 deg, recovery 0.94 m / 10.9 deg. Ab
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from algos.metrics import relation_metric, relations_within
+from algos.odometry import LaserOdometry
 from runtime import config as config_mod
 from runtime.commands.eval import load_relations
 from runtime.pipeline2d import Pipeline2D
 from runtime.replay_inputs import CarmenFormat
 from drivers.formats.carmen import open_text
+from tests import product_params as pp
 from tests.conftest import REPO
+from tests.test_icp_matcher import room_world, scan_at
 
 CLINIC_TURN = (630, 700)
 BOUND_M = 0.35
@@ -70,3 +74,27 @@ def test_laser_only_clinic_turn_slice_recovers(shared_data: Path, tmp_path: Path
     assert m["trans_abs_m"]["mean"] < BOUND_M, m["trans_abs_m"]
     assert m["rot_abs_deg"]["mean"] < BOUND_DEG, m["rot_abs_deg"]
     assert pipe.odometry.counters.get("frontend_recoveries", 0) > 0
+
+
+def _spin(decay: float) -> float:
+    """Turn at 0.3 rad/s for 1 s in the room, then 30 scans that cannot match (nothing in range)
+    while the robot stands still; the estimate's yaw after them (it should stay near 0.3 rad)."""
+    base = pp.odometry()
+    fe = replace(base.frontend, enabled=True, coast_turn_decay=decay)
+    odo = LaserOdometry(replace(base, frontend=fe), initial_pose=(2.0, 0.0, 0.0))
+    world = room_world()
+    for k in range(11):
+        odo.update(10.0 + 0.1 * k, scan_at(world, (2.0, 0.0, 0.03 * k), noise=0.002, seed=k))
+    blind = np.full((361, 2), np.nan)
+    for k in range(30):
+        est = odo.update(11.1 + 0.1 * k, blind)
+        assert not est.matched
+    return float(est.pose[2])
+
+
+def test_a_coasted_turn_fades_instead_of_spinning_the_estimate() -> None:
+    """fr-clinic records 3062-3100: the scans of a turn failed, and the held turn rate (-12 deg a
+    scan) spun the estimate through 360 deg while the robot had stopped turning."""
+    held, faded = _spin(1.0), _spin(0.5)
+    assert abs(held - 0.3) > 0.8, held  # 30 scans x 0.03 rad: the spin
+    assert abs(faded - 0.3) < 0.08, faded  # a geometric series: two scans of turn at most

@@ -279,6 +279,12 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     frontend_gap_window_yaw: Annotated[
         float, doc("correlative search after a gap: +- this turn", "rad", gt=0, le=math.pi)
     ] = math.pi
+    frontend_coast_turn_decay: Annotated[
+        float,
+        doc("while matches are rejected (the pose coasts on the constant-velocity model) its turn rate is "
+            "multiplied by this per scan (1 = held: a turn held through a long run of failures spins the "
+            "estimate)", ge=0, le=1),
+    ] = 1.0
     frontend_recover_window_xy: Annotated[
         float,
         doc("after a rejected match (the pose coasted on the prior) the next match is always searched in "
