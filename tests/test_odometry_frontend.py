@@ -105,14 +105,14 @@ ACES_CORRIDOR_BOUND_M = 0.10
 ACES_CORRIDOR_BOUND_DEG = 0.35  # recorded 0.25 deg before and after: the walls fix the heading
 
 
-def _aces_slice(shared: Path, out: Path, first: int, end: int) -> Path:
-    """The header (comments, PARAM) and the laser records ``first`` .. ``end - 1`` of aces."""
+def carmen_slice(log: Path, out: Path, first: int, end: int, kind: str = "FLASER") -> Path:
+    """The header (comments, PARAM) and the ``kind`` laser records ``first`` .. ``end - 1`` of ``log``."""
     keep, n = [], 0
-    with open_text(shared / "carmen" / "aces.clf.bz2") as f:
+    with open_text(log) as f:
         for line in f:
             if line.startswith(("#", "PARAM")):
                 keep.append(line)
-            elif line.startswith("FLASER"):
+            elif line.startswith(kind):
                 if first <= n < end:
                     keep.append(line)
                 n += 1
@@ -123,7 +123,7 @@ def _aces_slice(shared: Path, out: Path, first: int, end: int) -> Path:
 
 
 def test_laser_only_aces_corridor_slice_stays_accurate(shared_data: Path, tmp_path: Path, capsys) -> None:
-    log = _aces_slice(shared_data, tmp_path / "aces-corridor.clf", *ACES_CORRIDOR)
+    log = carmen_slice(shared_data / "carmen" / "aces.clf.bz2", tmp_path / "aces-corridor.clf", *ACES_CORRIDOR)
     cfg = Path(__file__).resolve().parents[1] / "config" / "carmen-laser.toml"
     assert cli(["replay", str(log), "--config", str(cfg), "--out", str(tmp_path / "o"), "--progress", "never"]) == 0
     folder = Path(capsys.readouterr().out.strip().splitlines()[-1])

@@ -29,35 +29,19 @@ from runtime import config as config_mod
 from runtime.commands.eval import load_relations
 from runtime.pipeline2d import Pipeline2D
 from runtime.replay_inputs import CarmenFormat
-from drivers.formats.carmen import open_text
 from tests import product_params as pp
 from tests.conftest import REPO
 from tests.test_icp_matcher import room_world, scan_at
+from tests.test_odometry_frontend import carmen_slice
 
 CLINIC_TURN = (630, 700)
 BOUND_M = 0.35
 BOUND_DEG = 6.5
 
 
-def _clinic_slice(shared: Path, out: Path, first: int, end: int) -> Path:
-    """The header (comments, PARAM) and the ROBOTLASER1 records ``first`` .. ``end - 1`` of fr-clinic."""
-    keep, n = [], 0
-    with open_text(shared / "carmen" / "fr-clinic_robotlaser.clf.bz2") as f:
-        for line in f:
-            if line.startswith(("#", "PARAM")):
-                keep.append(line)
-            elif line.startswith("ROBOTLASER1"):
-                if first <= n < end:
-                    keep.append(line)
-                n += 1
-                if n >= end:
-                    break
-    out.write_text("".join(keep))
-    return out
-
-
 def test_laser_only_clinic_turn_slice_recovers(shared_data: Path, tmp_path: Path) -> None:
-    log = _clinic_slice(shared_data, tmp_path / "clinic-turn.clf", *CLINIC_TURN)
+    log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-turn.clf",
+                       *CLINIC_TURN, kind="ROBOTLASER1")
     cfg = config_mod.load(REPO / "config" / "carmen-laser.toml")
     pipe = Pipeline2D(cfg.odometry, cfg.deskew)
     stamps, poses = [], []
