@@ -174,6 +174,44 @@ class OdometryEstimate:
     reason: str = ""
 
 
+class _ArchiveRows:
+    """``np.array`` of the archive's position and index lists, as arrays that grow at the end and
+    drop at the front as the lists do. Why: converting the lists (up to ``revisit_max_archive``
+    rows) at every keyframe, twice, was 6 % of the laser-only fr079 front end (issue 16). The lists
+    stay the truth: :meth:`arrays` converts them again when they are not the ones mirrored."""
+
+    def __init__(self) -> None:
+        self.pos = np.empty((64, 3))
+        self.idx = np.empty(64, dtype=np.int64)
+        self.lo = 0
+        self.hi = 0
+        self.src: Optional[list] = None
+
+    def append(self, row: Tuple[float, float, float], index: int) -> None:
+        if self.hi == self.pos.shape[0]:
+            n = self.hi - self.lo
+            cap = max(64, 2 * n)
+            pos = np.empty((cap, 3))
+            idx = np.empty(cap, dtype=np.int64)
+            pos[:n] = self.pos[self.lo:self.hi]
+            idx[:n] = self.idx[self.lo:self.hi]
+            self.pos, self.idx, self.lo, self.hi = pos, idx, 0, n
+        self.pos[self.hi] = row
+        self.idx[self.hi] = index
+        self.hi += 1
+
+    def popleft(self) -> None:
+        self.lo += 1
+
+    def arrays(self, pos: list, idx: list) -> Tuple[np.ndarray, np.ndarray]:
+        """``(np.array(pos), np.array(idx))`` of the lists as they stand."""
+        if self.src is not pos or self.hi - self.lo != len(pos):
+            self.pos = np.array(pos, dtype=np.float64).reshape(-1, 3)
+            self.idx = np.array(idx, dtype=np.int64).reshape(-1)
+            self.lo, self.hi, self.src = 0, len(pos), pos
+        return self.pos[self.lo:self.hi], self.idx[self.lo:self.hi]
+
+
 class LaserOdometry:
     """Stateful odometry; feed scans in time order with :meth:`update`."""
 
@@ -190,6 +228,7 @@ class LaserOdometry:
         self.archive: List[Keyframe] = []
         self._arch_pos: List[Tuple[float, float, float]] = []
         self._arch_idx: List[int] = []
+        self._arch_rows = _ArchiveRows()
         self._rev_key: Tuple[int, ...] = ()
         self._rev_ref: Optional[Reference] = None
         self._rev_ok = False
@@ -440,7 +479,7 @@ class LaserOdometry:
         if prm.revisit_keyframes <= 0:
             return
         if self._arch_pos:
-            p = np.array(self._arch_pos)
+            p = self._arch_rows.arrays(self._arch_pos, self._arch_idx)[0]
             d2 = (p[:, 0] - kf.pose[0]) ** 2 + (p[:, 1] - kf.pose[1]) ** 2
             near = d2 < prm.revisit_spacing * prm.revisit_spacing
             if np.any(near):
@@ -450,19 +489,21 @@ class LaserOdometry:
         self.archive.append(kf)
         self._arch_pos.append((float(kf.pose[0]), float(kf.pose[1]), float(kf.pose[2])))
         self._arch_idx.append(kf.index)
+        self._arch_rows.append(self._arch_pos[-1], kf.index)
         while len(self.archive) > prm.revisit_max_archive:
             self.archive.pop(0)
             self._arch_pos.pop(0)
             self._arch_idx.pop(0)
+            self._arch_rows.popleft()
 
     def _revisit(self) -> List[Keyframe]:
         """Archived keyframes near the current pose (nearest first, at most ``revisit_keyframes``)."""
         prm = self.params
         if prm.revisit_keyframes <= 0 or not self.archive:
             return []
-        p = np.array(self._arch_pos)
+        p, arch_idx = self._arch_rows.arrays(self._arch_pos, self._arch_idx)
         d2 = (p[:, 0] - self.pose[0]) ** 2 + (p[:, 1] - self.pose[1]) ** 2
-        old = np.array(self._arch_idx) <= self.scans - prm.revisit_min_age
+        old = arch_idx <= self.scans - prm.revisit_min_age
         idx = np.flatnonzero((d2 < prm.revisit_radius * prm.revisit_radius) & old)
         if idx.size == 0:
             return []
