@@ -46,7 +46,7 @@ Pure numpy/scipy: no I/O, nothing from runtime/ or drivers/.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -54,6 +54,9 @@ import numpy as np
 from algos.icp_reference import Reference
 from algos.icp_solve import eig3_min, safe_inverse, solve3
 from algos.icp_table import COL_NN, COL_NP
+
+#: Plain matches a ``Matcher(remember_last=True)`` keeps (the scan's tries from its guesses).
+_REMEMBER = 4
 
 #: Walking step for a nearest point found among (self, next, previous).
 _WALK = np.array([0, 1, -1], dtype=np.intp)
@@ -296,6 +299,11 @@ class _Pass:
         return j + _WALK[d2.argmin(axis=1)]
 
 
+def _copy_result(r: IcpResult) -> IcpResult:
+    """An independent copy (callers change ``ok`` / ``reason`` of the result they get)."""
+    return replace(r, pose=r.pose.copy(), covariance=r.covariance.copy(), information=r.information.copy())
+
+
 def _trim_threshold(eo: np.ndarray, prm: IcpParams) -> float:
     """The trimming threshold of the errors ``eo`` of the correspondences (reordered in place):
     the ``outliers_max_perc`` quantile, or ``outliers_adaptive_mult`` × the
@@ -311,8 +319,16 @@ def _trim_threshold(eo: np.ndarray, prm: IcpParams) -> float:
 class Matcher:
     """PL-ICP with fixed parameters; :meth:`match` is the hot path."""
 
-    def __init__(self, params: IcpParams) -> None:
+    def __init__(self, params: IcpParams, remember_last: bool = False) -> None:
         self.params = params
+        #: ``remember_last``: a match repeated with the same reference, points and first guess (no
+        #: weights, no prior) as one of the last ``_REMEMBER`` returns a copy of its result instead
+        #: of running again. Why: the
+        #: laser-only front end refines its correlative search's best pose by ICP, and in about 4 %
+        #: of the searches that pose is the guess itself, already matched (issue 16). Off by default
+        #: (a benchmark timing repeated matches must not be answered from memory).
+        self.remember_last = remember_last
+        self._last: List[Tuple[Reference, np.ndarray, Tuple[float, float, float], IcpResult]] = []
 
     def match(
         self,
@@ -343,6 +359,29 @@ class Matcher:
         pts = np.ascontiguousarray(points, dtype=np.float64)
         npts = int(pts.shape[0])
         x0, y0, th0 = (float(v) for v in guess)
+        key = (x0, y0, th0)
+        plain = self.remember_last and weights is None and prior_information is None
+        if plain:
+            for m_ref, m_pts, m_key, m_res in self._last:
+                if m_ref is ref and m_key == key and np.array_equal(m_pts, pts):
+                    return _copy_result(m_res)
+            res = self._match(ref, pts, key, None, None)
+            self._last = [(ref, pts.copy(), key, _copy_result(res))] + self._last[: _REMEMBER - 1]
+            return res
+        return self._match(ref, pts, key, weights, prior_information)
+
+    def _match(
+        self,
+        ref: Reference,
+        pts: np.ndarray,
+        guess: Tuple[float, float, float],
+        weights: Optional[np.ndarray],
+        prior_information: Optional[np.ndarray],
+    ) -> IcpResult:
+        """:meth:`match` (``pts`` contiguous float64)."""
+        prm = self.params
+        npts = int(pts.shape[0])
+        x0, y0, th0 = guess
         need = max(prm.min_correspondences, int(math.ceil(prm.min_correspondence_ratio * npts)), 3)
         if npts < need:
             return self._fail(guess, "too_few_points", 0, 0, npts)

@@ -217,7 +217,7 @@ class LaserOdometry:
 
     def __init__(self, params: OdometryParams, initial_pose: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         self.params = params
-        self.matcher = Matcher(self.params.icp)
+        self.matcher = Matcher(self.params.icp, remember_last=True)
         self.pose = np.array([float(v) for v in initial_pose])
         self.twist = np.zeros(3)  # body-frame (vx, vy, w) of the last interval
         self.stamp: Optional[float] = None
