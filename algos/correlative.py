@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.ndimage import maximum_filter
 
 
 @dataclass(frozen=True)
@@ -61,16 +60,17 @@ class ScoreGrid:
         p = np.asarray(points, dtype=np.float64)
         p = p[np.isfinite(p[:, 0]) & np.isfinite(p[:, 1])]
         self.res = float(resolution)
-        lo = p.min(axis=0) - margin if p.shape[0] else np.zeros(2)
-        hi = p.max(axis=0) + margin if p.shape[0] else np.ones(2)
+        # (extremes column by column: a reduction over the short axis of (N, 2) is several times slower)
+        x, y = p[:, 0], p[:, 1]
+        lo = np.array([x.min(), y.min()]) - margin if p.shape[0] else np.zeros(2)
+        hi = np.array([x.max(), y.max()]) + margin if p.shape[0] else np.ones(2)
         self.origin = lo
         shape = (np.ceil((hi - lo) / self.res).astype(int) + 1)
         g = np.zeros((int(shape[0]), int(shape[1])), dtype=np.float32)
         if p.shape[0]:
             ij = np.floor((p - lo) / self.res).astype(int)
             g[ij[:, 0], ij[:, 1]] = 1.0
-            soft = maximum_filter(g, size=3) * 0.5
-            g = np.maximum(g, soft)
+            g = np.maximum(g, _dilate3(g) * 0.5)
         g[0, :] = g[-1, :] = 0.0
         g[:, 0] = g[:, -1] = 0.0
         self.fine = g
@@ -81,7 +81,8 @@ class ScoreGrid:
         self.levels = [g]
         for k in range(int(level)):
             s = 1 << k
-            prev = np.pad(self.levels[-1], ((0, s), (0, s)))
+            prev = np.zeros((h + s, w + s), dtype=np.float32)
+            prev[:h, :w] = self.levels[-1]
             self.levels.append(np.maximum(np.maximum(prev[:h, :w], prev[s:, :w]), np.maximum(prev[:h, s:], prev[s:, s:])))
         self.coarse = self.levels[-1]
         self._padded: Dict[int, Tuple[List[np.ndarray], int]] = {}
@@ -102,6 +103,20 @@ class ScoreGrid:
     def cells(self, pts: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         ij = np.floor((pts - self.origin) / self.res).astype(np.int64)
         return ij[:, 0], ij[:, 1]
+
+
+def _dilate3(g: np.ndarray) -> np.ndarray:
+    """The maximum over each cell's 3 × 3 neighbourhood, edge cells over the part that exists: the
+    values of ``scipy.ndimage.maximum_filter(g, size=3)`` (its default edge mode reflects, which
+    adds no new value). Four shifted maxima: a fraction of the filter's cost on the front end's
+    small grids (issue 16)."""
+    r = g.copy()
+    np.maximum(r[1:], g[:-1], out=r[1:])
+    np.maximum(r[:-1], g[1:], out=r[:-1])
+    out = r.copy()
+    np.maximum(out[:, 1:], r[:, :-1], out=out[:, 1:])
+    np.maximum(out[:, :-1], r[:, 1:], out=out[:, :-1])
+    return out
 
 
 #: elements (candidates × points) gathered per numpy call: large calls, bounded memory (~16 MB of indices)
