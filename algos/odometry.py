@@ -548,9 +548,15 @@ class LaserOdometry:
         self.counters["revisit_snaps"] = self.counters.get("revisit_snaps", 0) + 1
         self._snapped = True
         self.pose = np.asarray(res.pose, dtype=np.float64)
+        # one transform of the window's tables end to end (elementwise: the same values as one
+        # per table, at a fraction of the calls), then each keyframe's rows as its own array
+        moved = transform_table(np.concatenate([k.table for k in self.keyframes]), corr) if self.keyframes else None
+        at = 0
         for k in self.keyframes:
             k.pose = se2.compose(corr, k.pose)
-            k.table = transform_table(k.table, corr)
+            n = k.table.shape[0]
+            k.table = moved[at:at + n].copy()  # type: ignore[index]  (not None while there are keyframes)
+            at += n
         if self._odom_anchor is not None:
             o, e = self._odom_anchor
             self._odom_anchor = (o, se2.compose(corr, e))
