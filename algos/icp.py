@@ -290,9 +290,9 @@ class _Pass:
     def walk(self, j: np.ndarray, d2: Optional[np.ndarray]) -> np.ndarray:
         """Each point's nearest reference point by one step along scan order (self, next, prev)."""
         if d2 is None:
-            # (self, next, prev) as complex numbers: a view of the table's first six
-            # columns, so the distances are one gather, one subtraction, two squares
-            dz = self.table[:, :6].view(np.complex128).take(j, axis=0)
+            # (self, next, prev) as complex numbers (Reference.walk_z), so the distances are one
+            # gather, one subtraction, two squares
+            dz = self.ref.walk_z.take(j, axis=0)
             dz -= self.q_z[:, None]
             d2 = np.square(dz.real)
             d2 += np.square(dz.imag)

@@ -211,7 +211,7 @@ class Reference:
     and one kd-tree build (:meth:`from_tables`).
     """
 
-    __slots__ = ("points", "table", "_tree", "n", "single_normal", "_lean", "_rows", "has_line", "ordered")
+    __slots__ = ("points", "table", "_tree", "n", "single_normal", "_lean", "_rows", "has_line", "ordered", "_walk_z")
 
     def __init__(self, table: np.ndarray, ordered: bool = False) -> None:
         t = np.ascontiguousarray(table, dtype=np.float64)
@@ -232,6 +232,7 @@ class Reference:
         self.single_normal = bool((t[:, COL_NN:COL_NN + 2] == t[:, COL_NP:COL_NP + 2]).all())
         self._lean: Optional[np.ndarray] = None
         self._rows: Optional[np.ndarray] = None
+        self._walk_z: Optional[np.ndarray] = None
         nn = t[:, COL_NN] != 0.0
         nn |= t[:, COL_NN + 1] != 0.0
         if not self.single_normal:  # (with one normal per point the other pair is the same)
@@ -258,8 +259,19 @@ class Reference:
         if self._rows is None and self.single_normal:
             r = self.table[:, ROWS_COLS]  # columns 2 and 3: scratch, the matcher overwrites them
             np.negative(r[:, 5], out=r[:, 5])
-            self._rows = r
+            # row-major: the fancy index above comes out column-major, and the matcher's gather of
+            # rows cost 8x as much from it (issue 16). (The copy after the negation on purpose:
+            # numpy 2.4's in-place negative of a column of a row-major 8-column array is wrong.)
+            self._rows = np.ascontiguousarray(r)
         return self._rows
+
+    @property
+    def walk_z(self) -> np.ndarray:
+        """Per point (self, next, previous) as complex numbers, ``(n, 3)``, contiguous: the rows a
+        walk along scan order gathers (from a strided view of the table the gather was 8x slower)."""
+        if self._walk_z is None:
+            self._walk_z = np.ascontiguousarray(self.table[:, :6]).view(np.complex128)
+        return self._walk_z
 
     @property
     def tree(self) -> cKDTree:
