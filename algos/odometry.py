@@ -39,114 +39,12 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
-from algos.frontend import CorrelativeSearch, FrontEndParams, after_gap, doubtful, prefer_correlative, search_window
-from algos.icp import IcpParams, IcpResult, Matcher
+from algos.frontend import CorrelativeSearch, after_gap, doubtful, prefer_correlative, search_window
+from algos.icp import IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
-
-
-@dataclass(frozen=True)
-class OdometryParams:
-    """Keyframe map and matcher settings. No defaults here: they live, with units and ranges, in the
-    ``[odometry]`` settings (runtime/settings/odometry.py), which build these objects."""
-
-    icp: IcpParams
-    keyframe_distance: float
-    keyframe_angle: float
-    keyframe_scans: int
-    submap_keyframes: int
-    #: ±neighbours of the line fitted at each keyframe point (0: Censi's two-point segments).
-    normal_window: int
-    max_flatness: float
-    max_segment_length: float
-    segment_range_factor: float
-    #: Keep every k-th point of the scan being matched (1: all).
-    match_stride: int
-    #: Keep every k-th fitted point of a keyframe in the map (1: all; needs normal_window > 0).
-    keyframe_stride: int
-    #: Caps (0 = none): a scan with more valid points is matched with every k-th point so that at
-    #: most ``max_match_points`` remain; a keyframe keeps at most ``max_keyframe_points`` fitted
-    #: points (the stride grows to fit). A 1440-beam scan carries no more information for a 2D
-    #: pose than a few hundred well-spread points, and costs four times as much per iteration.
-    max_match_points: int
-    max_keyframe_points: int
-    #: Two first guesses further apart than this are matched separately and the better kept.
-    hypothesis_distance: float
-    hypothesis_angle: float
-    #: A match that explains less than this fraction of its points is retried from the other
-    #: guesses and from "no motion" (0 disables every retry).
-    hypothesis_retry_score: float
-    #: Another guess's match replaces the preferred one only when its score is this much higher.
-    hypothesis_margin: float
-    #: A match whose score (fraction of points within score_distance of a line) is below this is
-    #: rejected: the pose comes from the prior and the scan does not become a keyframe.
-    min_score: float
-    #: After this many failed matches in a row a keyframe is added from the prior's pose anyway.
-    failed_keyframe_after: int
-    #: Revisits (0 keyframes = off): keyframes leaving the recent window are archived (one per
-    #: ``revisit_spacing`` and ``revisit_angle``, at most ``revisit_max_archive``), and the map
-    #: also holds up to ``revisit_keyframes`` archived ones within ``revisit_radius`` of the pose.
-    revisit_keyframes: int
-    revisit_radius: float
-    revisit_spacing: float
-    revisit_angle: float
-    revisit_max_archive: int
-    #: Before a keyframe is added near archived ones, the scan is matched against those alone; a
-    #: match explaining at least ``revisit_min_score`` of its points, not degenerate, moves the pose
-    #: and the whole recent window rigidly onto the old map (drift since the last visit removed).
-    #: Tried at most every ``revisit_every`` keyframes (the nearest archived set changes with nearly
-    #: every keyframe, but the places it covers do not); archived keyframes younger than
-    #: ``revisit_min_age`` scans are not "places seen before" (they share the recent drift).
-    revisit_min_score: float
-    revisit_every: int
-    revisit_min_age: int
-    revisit_degeneracy: float
-    #: With ``revisit_gain_check``, a snap that moves the pose further than
-    #: ``revisit_free_correction`` (m; or turns it more than ``revisit_free_angle``) must also
-    #: explain the scan better than the pose it replaces does, against the same archived keyframes:
-    #: by ``revisit_min_gain`` of its points. Real drift shows as a low score of the current pose
-    #: there; an object the old map never saw (an obstacle that appeared in a corridor) can pull the
-    #: match along the corridor with nothing gained. Off by default: on the CARMEN logs (log
-    #: odometry as the prior) it refuses corrections that help (fr079 0.040 -> 0.151 m); the rover
-    #: profile turns it on.
-    revisit_gain_check: bool
-    revisit_free_correction: float
-    revisit_free_angle: float
-    revisit_min_gain: float
-    #: Rebuild the map (concatenation + kd-tree) only every k-th keyframe (1 = at each). The newest
-    #: keyframes overlap the map almost entirely, so matching a scan against a map one or two
-    #: keyframes old loses little, and the rebuild is a large share of a scan's cost.
-    rebuild_every: int
-    #: Standard deviations of the wheel-odometry prior (per scan interval): translation
-    #: ``odom_sigma_xy + odom_sigma_xy_rel · distance``, yaw ``odom_sigma_yaw +
-    #: odom_sigma_yaw_rel · |turn|``. Used as a prior in the matcher (0 in both = no prior term).
-    odom_sigma_xy: float
-    odom_sigma_xy_rel: float
-    odom_sigma_yaw: float
-    odom_sigma_yaw_rel: float
-    #: Same for the constant-velocity / IMU guess (laser-only mode).
-    cv_sigma_xy: float
-    cv_sigma_yaw: float
-    #: The constant-velocity model's twist is re-estimated only over scan intervals of at least this
-    #: many seconds (s), and is capped at ``max_speed`` (m/s) and ``max_turn_rate`` (rad/s); 0 = no cap.
-    #: Why (issue 10): after a process stall the scans queued in the socket buffer can come out with
-    #: stamps a few ms apart while the sensor moved 0.1 s worth between them; motion / 3 ms is a twist
-    #: of tens of m/s, the next guess lands metres away, the match fails, the failed guess re-derives
-    #: the same twist, and the pose runs away at 70+ m/s (seen in a starved run). A wild pose made
-    #: the map's bounding box, and so every save, hundreds of MB.
-    min_twist_dt: float
-    max_speed: float
-    max_turn_rate: float
-    #: The laser-only front end (:mod:`algos.frontend`): a correlative search when ICP is doubtful.
-    frontend: FrontEndParams
-
-    def __post_init__(self) -> None:
-        if self.submap_keyframes < 1:
-            raise ValueError("submap_keyframes must be >= 1")
-        if self.keyframe_scans < 1:
-            raise ValueError("keyframe_scans must be >= 1")
-        if self.match_stride < 1:
-            raise ValueError("match_stride must be >= 1")
+from algos.odometry_params import OdometryParams
+from algos.rowmirror import ArchiveRows
 
 
 @dataclass
@@ -186,7 +84,7 @@ class LaserOdometry:
 
     def __init__(self, params: OdometryParams, initial_pose: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         self.params = params
-        self.matcher = Matcher(self.params.icp)
+        self.matcher = Matcher(self.params.icp, remember_last=True)
         self.pose = np.array([float(v) for v in initial_pose])
         self.twist = np.zeros(3)  # body-frame (vx, vy, w) of the last interval
         self.stamp: Optional[float] = None
@@ -198,6 +96,7 @@ class LaserOdometry:
         self.archive: List[Keyframe] = []
         self._arch_pos: List[Tuple[float, float, float]] = []
         self._arch_idx: List[int] = []
+        self._arch_rows = ArchiveRows()
         self._rev_key: Tuple[int, ...] = ()
         self._rev_ref: Optional[Reference] = None
         self._rev_ok = False
@@ -474,7 +373,7 @@ class LaserOdometry:
         if self.map_odom is not None:  # archived at its place in the back end's map frame
             kf = _moved(kf, self.map_odom)
         if self._arch_pos:
-            p = np.array(self._arch_pos)
+            p = self._arch_rows.arrays(self._arch_pos, self._arch_idx)[0]
             d2 = (p[:, 0] - kf.pose[0]) ** 2 + (p[:, 1] - kf.pose[1]) ** 2
             near = d2 < prm.revisit_spacing * prm.revisit_spacing
             if np.any(near):
@@ -484,20 +383,22 @@ class LaserOdometry:
         self.archive.append(kf)
         self._arch_pos.append((float(kf.pose[0]), float(kf.pose[1]), float(kf.pose[2])))
         self._arch_idx.append(kf.index)
+        self._arch_rows.append(self._arch_pos[-1], kf.index)
         while len(self.archive) > prm.revisit_max_archive:
             self.archive.pop(0)
             self._arch_pos.pop(0)
             self._arch_idx.pop(0)
+            self._arch_rows.popleft()
 
     def _revisit(self) -> List[Keyframe]:
         """Archived keyframes near the current pose (nearest first, at most ``revisit_keyframes``)."""
         prm = self.params
         if prm.revisit_keyframes <= 0 or not self.archive:
             return []
-        p = np.array(self._arch_pos)
+        p, arch_idx = self._arch_rows.arrays(self._arch_pos, self._arch_idx)
         here = self.pose if self.map_odom is None else se2.compose(self.map_odom, self.pose)
         d2 = (p[:, 0] - here[0]) ** 2 + (p[:, 1] - here[1]) ** 2
-        old = np.array(self._arch_idx) <= self.scans - prm.revisit_min_age
+        old = arch_idx <= self.scans - prm.revisit_min_age
         idx = np.flatnonzero((d2 < prm.revisit_radius * prm.revisit_radius) & old)
         if idx.size == 0:
             return []
@@ -542,9 +443,15 @@ class LaserOdometry:
         self.counters["revisit_snaps"] = self.counters.get("revisit_snaps", 0) + 1
         self._snapped = True
         self.pose = np.asarray(res.pose, dtype=np.float64)
+        # one transform of the window's tables end to end (elementwise: the same values as one
+        # per table, at a fraction of the calls), then each keyframe's rows as its own array
+        moved = transform_table(np.concatenate([k.table for k in self.keyframes]), corr) if self.keyframes else None
+        at = 0
         for k in self.keyframes:
             k.pose = se2.compose(corr, k.pose)
-            k.table = transform_table(k.table, corr)
+            n = k.table.shape[0]
+            k.table = moved[at:at + n].copy()  # type: ignore[index]  (not None while there are keyframes)
+            at += n
         if self._odom_anchor is not None:
             o, e = self._odom_anchor
             self._odom_anchor = (o, se2.compose(corr, e))

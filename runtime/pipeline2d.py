@@ -28,7 +28,8 @@ import numpy as np
 from algos import se2
 from algos.deskew import deskew, deskew_constant_velocity, gyro_covers, yaw_from_gyro
 from algos.icp import IcpParams
-from algos.odometry import LaserOdometry, OdometryEstimate, OdometryParams
+from algos.odometry import LaserOdometry, OdometryEstimate
+from algos.odometry_params import OdometryParams
 from runtime.messages import LaserScan, RegisteredScan
 from runtime.settings.convert import to_params
 from runtime.settings.deskew import DeskewSettings

@@ -18,7 +18,7 @@ from algos.grid import GridParams
 from algos.imu import ImuFilterParams, RotationHistory
 from algos.obstacles import Footprint, ObstacleParams
 from algos.correlative import CorrelativeParams
-from algos.odometry import OdometryParams
+from algos.odometry_params import OdometryParams
 from algos.posegraph import PoseGraphParams
 from runtime.pipeline2d import icp_params, odometry_params
 from runtime.settings.slam import SlamSettings

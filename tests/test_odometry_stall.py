@@ -9,7 +9,8 @@ import math
 import numpy as np
 
 from algos import se2
-from algos.odometry import LaserOdometry, OdometryParams
+from algos.odometry import LaserOdometry
+from algos.odometry_params import OdometryParams
 from tests import product_params as pp
 from tests.test_icp_matcher import room_world, scan_at
 

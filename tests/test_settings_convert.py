@@ -23,7 +23,7 @@ from algos.grid import GridParams
 from algos.imu import ImuFilterParams
 from algos.obstacles import Hysteresis, ObstacleParams
 from algos.loops import LoopParams
-from algos.odometry import OdometryParams
+from algos.odometry_params import OdometryParams
 from algos.odometry3d import Odometry3DParams
 from runtime.pipeline2d import icp_params, odometry_params
 from runtime.pipeline3d import odometry_params as lio_odometry_params
