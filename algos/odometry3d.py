@@ -34,7 +34,7 @@ from typing import List, Optional, Tuple
 import numpy as np
 
 from algos import se3
-from algos.register3d import AdaptiveThreshold, RegisterParams, ThresholdParams, register
+from algos.register3d import AdaptiveThreshold, Registration, RegisterParams, ThresholdParams, fit_score, register
 from algos.voxelmap import VoxelMap, voxel_downsample
 
 #: Shortest time between two frames that a velocity is taken from (s): a partial frame closed early
@@ -77,6 +77,9 @@ class Odometry3DParams:
     max_iterations: int
     convergence: float
     prior_translation: float
+    refine_kernel: float
+    guard_deviation: float
+    guard_distance: float
     keyframe_distance: float
     keyframe_angle: float
     min_inliers: int
@@ -108,7 +111,8 @@ class Odometry3D:
         self.p = params
         self.map = VoxelMap(params.voxel_size, params.max_points_per_voxel, params.map_distance, params.map_max_points)
         self.threshold = AdaptiveThreshold(ThresholdParams(params.initial_threshold, params.min_motion, params.max_range))
-        self._reg = RegisterParams(params.max_iterations, params.convergence, params.prior_translation)
+        self._reg = RegisterParams(params.max_iterations, params.convergence, params.prior_translation,
+                                   params.refine_kernel)
         self.pose = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
         self.delta = np.eye(4)
         self._key_pose: Optional[np.ndarray] = None
@@ -124,6 +128,9 @@ class Odometry3D:
         #: between them (None until a frame came with ``imu_motion``)
         self.world_velocity: Optional[np.ndarray] = None
         self._last_registered = False
+        #: frames whose registration the guard re-ran from the last pose, and those where that won
+        self.guarded = 0
+        self.guard_wins = 0
         #: the stamp of the last frame whose registration was accepted, and the rejected ones since
         self._registered_at: Optional[float] = None
         self._rejected_run = 0
@@ -197,6 +204,32 @@ class Odometry3D:
         source = frame[voxel_downsample(frame, self.p.voxel_size * self.p.source_voxel_ratio)]
         return frame, source, fi
 
+    def _register(self, source: np.ndarray, pred: np.ndarray, reach: float, kernel: float,
+                  normals: Optional[np.ndarray]) -> Registration:
+        """:func:`register` from the prediction, guarded (``guard_deviation > 0``): a result that did
+        not converge, or moved more than ``guard_deviation`` m from the prediction, is registered again
+        from the last pose (zero motion) and the two are ranked by :func:`fit_score`.
+
+        Why: on keyframes far apart in rotation the constant-velocity prediction's rotation is off by
+        up to 0.24 rad, and from there a registration can lock on to the wrong side of a structure
+        (Avia keyframes 182 and 204, issue 17: 1.7-2 m off the true motion, mostly hitting the
+        iteration cap) while the good ones of that walk move at most 0.41 m from the prediction. The
+        velocity then carries the jump into the next frames. Started from zero motion the same frame
+        registers to within 5 cm, and fits the map with twice the points within ``guard_distance``."""
+        tree, pts = self.map.tree(), self.map.points
+        r = register(source, tree, pts, pred, reach, kernel, self._reg, normals)
+        if self.p.guard_deviation <= 0:
+            return r
+        dev = float(np.linalg.norm(r.pose[:3, 3] - pred[:3, 3]))
+        if r.converged and dev <= self.p.guard_deviation:
+            return r
+        self.guarded += 1
+        alt = register(source, tree, pts, self.pose, reach, kernel, self._reg, normals)
+        if fit_score(source, tree, alt.pose, self.p.guard_distance) < fit_score(source, tree, r.pose, self.p.guard_distance):
+            self.guard_wins += 1
+            return alt
+        return r
+
     def _is_keyframe(self, pose: np.ndarray) -> bool:
         if self._key_pose is None or (self.p.keyframe_distance <= 0 and self.p.keyframe_angle <= 0):
             return True
@@ -223,8 +256,7 @@ class Odometry3D:
             if self.p.point_to_plane:
                 self.map.estimate_normals(self.p.normal_neighbours, self.p.planarity)
                 normals = self.map.normals
-            r = register(source, self.map.tree(), self.map.points, pred, reach, sigma * self.p.kernel_ratio, self._reg,
-                         normals) if source.shape[0] >= 6 else None
+            r = self._register(source, pred, reach, sigma * self.p.kernel_ratio, normals) if source.shape[0] >= 6 else None
             rejected = r is None or r.inliers < self.p.min_inliers
             if rejected:
                 # Too little matched to trust (a partial frame closed early on a loaded host: 2,688 of

@@ -38,6 +38,7 @@ class RegisterParams:
     max_iterations: int
     convergence: float  # |dx| (m and rad together) below which the iteration stops
     prior_translation: float  # information of the prediction's translation, in inlier-point equivalents
+    refine_kernel: float = 0.0  # > 0: a second stage from the first's result with this kernel scale
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,7 @@ class Registration:
     iterations: int
     inliers: int
     rms: float
+    converged: bool = True  # the last step was below ``convergence`` (not stopped by the iteration cap)
 
 
 def _weights(r2: np.ndarray, kernel: float) -> np.ndarray:
@@ -57,7 +59,17 @@ def _weights(r2: np.ndarray, kernel: float) -> np.ndarray:
     if kernel <= 0:
         return np.ones(r2.shape)
     k2 = kernel * kernel
-    return k2 * k2 / (kernel + r2) ** 2
+    return k2 / (kernel + r2) ** 2
+
+
+def _cross_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """Row-wise ``a x b`` into ``out`` ((N, 3) each): ``np.cross`` costs ~100 us of axis handling
+    a call, more than the arithmetic on a frame's few hundred rows, and it runs twice an iteration."""
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    np.subtract(ay * bz, az * by, out=out[:, 0])
+    np.subtract(az * bx, ax * bz, out=out[:, 1])
+    np.subtract(ax * by, ay * bx, out=out[:, 2])
 
 
 def _point_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.ndarray, np.ndarray, float]:
@@ -84,9 +96,11 @@ def _point_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.n
     # rotation block: sum w * [p]x^T [p]x = sum w (|p|^2 I - p p^T)
     P = src_w.T @ (src_w * w[:, None])
     H[3:, 3:] = np.eye(3) * np.trace(P) - P
-    g[:3] = (w[:, None] * r).sum(axis=0)
+    g[:3] = w @ r
     # rotation part of J^T r: (-[p]x)^T r = [p]x r = p x r
-    g[3:] = (w[:, None] * np.cross(src_w, r)).sum(axis=0)
+    c = np.empty_like(src_w)
+    _cross_into(src_w, r, c)
+    g[3:] = w @ c
     return H, g, float(np.sum(w * r2))
 
 
@@ -98,23 +112,39 @@ def _plane_step(src_w: np.ndarray, tgt: np.ndarray, nrm: np.ndarray, kernel: flo
     w = _weights(r2, kernel)
     J = np.empty((r.size, 6))
     J[:, :3] = nrm
-    J[:, 3:] = np.cross(src_w, nrm)
+    _cross_into(src_w, nrm, J[:, 3:])
     Jw = J * w[:, None]
     return Jw.T @ J, Jw.T @ r, float(np.sum(w * r2))
 
 
-def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial: np.ndarray,
-             max_distance: float, kernel: float, params: RegisterParams,
-             normals: Optional[np.ndarray] = None) -> Registration:
-    """Align ``source`` (sensor frame, (N, 3)) to the map starting from ``initial`` (4x4). With
-    ``normals`` (one per map point, NaN where the map has no plane) a correspondence on a plane is a
-    point-to-plane residual (one row), the others point-to-point (three rows)."""
-    T = np.array(initial, dtype=np.float64)
+def _step(dx: np.ndarray) -> np.ndarray:
+    """``se3.exp`` of a Gauss-Newton step ``(tx ty tz rx ry rz)`` written out for one 3-vector
+    (``se3.so3_exp`` builds its skew matrix by stacking arrays, ~0.1 ms a call, once an iteration)."""
+    wx, wy, wz = float(dx[3]), float(dx[4]), float(dx[5])
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-16:
+        a, b = 1.0, 0.5
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    K = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    T = np.eye(4)
+    T[:3, :3] += a * K + b * (K @ K)
+    T[:3, 3] = dx[:3]
+    return T
+
+
+def _gauss_newton(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, start: np.ndarray,
+                  initial: np.ndarray, max_distance: float, kernel: float, params: RegisterParams,
+                  normals: Optional[np.ndarray], max_iterations: int) -> Tuple[np.ndarray, np.ndarray, float, int, int, bool]:
+    """One robust Gauss-Newton run from ``start``: ``(T, H, sse, inliers, iterations, converged)``
+    (``initial``, the prediction, anchors the translation prior)."""
+    T = np.array(start, dtype=np.float64)
     P = np.zeros((6, 6))
     P[:3, :3] = np.eye(3) * params.prior_translation
     H = np.eye(6)
-    sse, n_in, it = 0.0, 0, 0
-    for it in range(1, params.max_iterations + 1):
+    sse, n_in, it, converged = 0.0, 0, 0, False
+    for it in range(1, max_iterations + 1):
         src_w = source @ T[:3, :3].T + T[:3, 3]
         dist, idx = tree.query(src_w, k=1, distance_upper_bound=max_distance)
         ok = np.isfinite(dist)
@@ -140,9 +170,32 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
             g[:3] += params.prior_translation * (T[:3, 3] - dR @ initial[:3, 3])
             H = H + P
         dx = np.linalg.solve(H + np.eye(6) * 1e-9, -g)
-        T = se3.exp(np.r_[dx[3:], dx[:3]]) @ T
+        T = _step(dx) @ T
         if float(np.linalg.norm(dx)) < params.convergence:
+            converged = True
             break
+    return T, H, sse, n_in, it, converged
+
+
+def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial: np.ndarray,
+             max_distance: float, kernel: float, params: RegisterParams,
+             normals: Optional[np.ndarray] = None) -> Registration:
+    """Align ``source`` (sensor frame, (N, 3)) to the map starting from ``initial`` (4x4). With
+    ``normals`` (one per map point, NaN where the map has no plane) a correspondence on a plane is a
+    point-to-plane residual (one row), the others point-to-point (three rows).
+
+    With ``params.refine_kernel > 0`` a second run starts from the first's result with that (smaller)
+    kernel scale: the first, with KISS-ICP's kernel (on keyframes far apart in rotation its sigma is
+    metres, so nearly flat), has the wide basin a poor prediction needs, but every match within reach
+    weighs the same there, wrong ones too, and they bias the pose by a decimetre or more; the second,
+    already in the basin, down-weights them (Avia keyframes, issue 17: ATE 0.15 m -> 0.04 m). The
+    iterations of both count against ``max_iterations``."""
+    T, H, sse, n_in, it, conv = _gauss_newton(source, tree, map_points, initial, initial, max_distance, kernel,
+                                              params, normals, params.max_iterations)
+    if params.refine_kernel > 0 and it < params.max_iterations and n_in >= 6:
+        T, H, sse, n_in, it2, conv = _gauss_newton(source, tree, map_points, T, initial, max_distance,
+                                                   params.refine_kernel, params, normals, params.max_iterations - it)
+        it += it2
     dof = max(3 * n_in - 6, 1)
     s2 = sse / dof
     try:
@@ -150,7 +203,15 @@ def register(source: np.ndarray, tree: cKDTree, map_points: np.ndarray, initial:
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), math.inf)
     rms = math.sqrt(sse / max(n_in, 1))
-    return Registration(se3.orthonormalize(T), cov, it, n_in, rms)
+    return Registration(se3.orthonormalize(T), cov, it, n_in, rms, conv)
+
+
+def fit_score(source: np.ndarray, tree: cKDTree, pose: np.ndarray, distance: float) -> float:
+    """Mean of ``min(d, distance)^2`` over the source points moved by ``pose`` (``d`` the distance to
+    the nearest map point): a truncated least-squares cost that ranks candidate poses of one frame by
+    how much of it lies on the map, whatever kernel produced them (a lower score is a better fit)."""
+    d, _ = tree.query(source @ pose[:3, :3].T + pose[:3, 3], k=1, distance_upper_bound=distance)
+    return float(np.mean(np.minimum(d, distance) ** 2)) if d.size else math.inf
 
 
 @dataclass(frozen=True)
@@ -186,4 +247,4 @@ class AdaptiveThreshold:
         return math.sqrt(self._sse / self._n)
 
 
-__all__ = ["AdaptiveThreshold", "Registration", "RegisterParams", "ThresholdParams", "register"]
+__all__ = ["AdaptiveThreshold", "Registration", "RegisterParams", "ThresholdParams", "fit_score", "register"]

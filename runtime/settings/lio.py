@@ -62,6 +62,16 @@ class LioSettings(Section, frozen=True, kw_only=True):
     prior_translation: Annotated[
         float, doc("weight of the constant-velocity prediction's translation, in matched-point equivalents "
                    "(holds the directions a corridor or one wall leaves free); 0 = none", ge=0)] = 0.0
+    refine_kernel: Annotated[
+        float, doc("> 0: a second Gauss-Newton run from the first's result with this Geman-McClure kernel scale "
+                   "(compared with squared residuals, m^2, as kernel_ratio x sigma is): down-weights the wrong "
+                   "matches the first, wide kernel lets pull; 0 = one run", ge=0)] = 0.1
+    guard_deviation: Annotated[
+        float, doc("a registration that moved more than this from the prediction, or hit max_iterations, is run "
+                   "again from the last pose and the better fit kept (guard_distance); 0 = off", "m", ge=0)] = 0.8
+    guard_distance: Annotated[
+        float, doc("the guard ranks two poses by the mean squared distance of the registration points to the map, "
+                   "each distance capped at this", "m", gt=0)] = 0.3
     keyframe_distance: Annotated[
         float, doc("the map takes a frame after this much motion since the last (0 and angle 0: every frame)", "m",
                    ge=0)] = 0.0
