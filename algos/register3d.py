@@ -78,19 +78,13 @@ def _point_step(src_w: np.ndarray, tgt: np.ndarray, kernel: float) -> Tuple[np.n
     r = src_w - tgt
     r2 = np.einsum("ij,ij->i", r, r)
     w = _weights(r2, kernel)
-    x, y, z = src_w[:, 0], src_w[:, 1], src_w[:, 2]
     # J rows for residual components (tx ty tz | rx ry rz): d(Ts) = v - [Ts]x w_rot
     H = np.zeros((6, 6))
     g = np.zeros(6)
     sw = float(np.sum(w))
-    wx, wy, wz = w * x, w * y, w * z
+    mx, my, mz = w @ src_w  # sum w p: the translation-rotation block is sum w (-[p]x)
     H[:3, :3] = np.eye(3) * sw
-    # translation-rotation block: sum w * (-[p]x)
-    B = np.array([
-        [0.0, np.sum(wz), -np.sum(wy)],
-        [-np.sum(wz), 0.0, np.sum(wx)],
-        [np.sum(wy), -np.sum(wx), 0.0],
-    ])
+    B = np.array([[0.0, mz, -my], [-mz, 0.0, mx], [my, -mx, 0.0]])
     H[:3, 3:] = B
     H[3:, :3] = B.T
     # rotation block: sum w * [p]x^T [p]x = sum w (|p|^2 I - p p^T)

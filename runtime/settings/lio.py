@@ -38,7 +38,7 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5
     source_voxel_ratio: Annotated[
         float, doc("registration points: frame downsampled again at this x voxel_size", gt=0, le=10)] = 1.5
-    max_points_per_voxel: Annotated[int, doc("points kept per map voxel", ge=1, le=1000)] = 20
+    max_points_per_voxel: Annotated[int, doc("points kept per map voxel", ge=1, le=1000)] = 10
     neighbour_reach: Annotated[
         float, doc("correspondences at most this x voxel_size away (and 3 sigma)", gt=0, le=10)] = 2.0
     kernel_ratio: Annotated[
@@ -57,8 +57,8 @@ class LioSettings(Section, frozen=True, kw_only=True):
                  "voxels lap after lap; ~300 bytes of peak memory a point)", ge=1000)] = 250_000
     initial_threshold: Annotated[float, doc("adaptive threshold before any motion was seen", "m", gt=0)] = 2.0
     min_motion: Annotated[float, doc("prediction deviations below this do not update the threshold", "m", ge=0)] = 0.1
-    max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame", ge=1, le=1000)] = 500
-    convergence: Annotated[float, doc("stop when a step |dx| (m and rad) is below this", gt=0)] = 1e-4
+    max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame (both runs of refine_kernel; a frame that hits it is guarded)", ge=1, le=1000)] = 30
+    convergence: Annotated[float, doc("stop when a step |dx| (m and rad) is below this", gt=0)] = 1e-3
     prior_translation: Annotated[
         float, doc("weight of the constant-velocity prediction's translation, in matched-point equivalents "
                    "(holds the directions a corridor or one wall leaves free); 0 = none", ge=0)] = 0.0
