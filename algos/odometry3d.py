@@ -19,8 +19,11 @@ Per frame (points in the sensor frame, one stamp):
    rotation replaced by the IMU's when the caller gives one; for a continuous stream
    (``time_scaled``) the velocity is per second, or the IMU's motion over the gap propagates the pose
    (:meth:`Odometry3D.prediction`);
-4. :func:`algos.register3d.register` against the map with the adaptive threshold; a registration that
-   matched fewer than ``min_inliers`` points is rejected (the prediction stands, the map skips it);
+4. :func:`algos.register3d.register` against the map with the adaptive threshold (then refined with
+   ``refine_kernel``), guarded (:meth:`Odometry3D._register`: a result that hit the iteration cap or
+   moved more than ``guard_deviation`` from the prediction is run again from the last pose, and the
+   better fit kept); a registration that matched fewer than ``min_inliers`` points is rejected (the
+   prediction stands, the map skips it);
 5. on a keyframe (moved ``keyframe_distance`` m or turned ``keyframe_angle`` rad since the last
    one; 0 and 0 make every frame one) ``frame`` is added to the :class:`algos.voxelmap.VoxelMap`
    (``voxel_size``, ``max_points_per_voxel``, radius ``map_distance``, at most ``map_max_points``).

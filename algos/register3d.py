@@ -13,6 +13,8 @@ and its public C++ code, re-derived here in numpy):
   pose, measured as the largest point displacement it causes within ``max_range`` (``|t| + 2
   max_range sin(theta / 2)``), is collected when it exceeds ``min_motion``; the
   threshold ``sigma`` is the root mean square of those deviations and ``initial_threshold``. Correspondences farther than ``3 sigma`` are rejected and the kernel scale is ``sigma / 3``.
+* **Refinement** (``refine_kernel``, not KISS-ICP's): a second run from the first's result with a
+  fixed small kernel; see :func:`register`. :func:`fit_score` ranks candidate poses (the odometry's guard).
 * **Correspondences**: one ``cKDTree.query`` over all source points per iteration, with
   ``distance_upper_bound`` so rejected points cost nothing more.
 * **Covariance** of the result (6x6, order tx ty tz rx ry rz, in the world frame of the left

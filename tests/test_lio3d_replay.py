@@ -15,10 +15,10 @@ from drivers.formats.poses3d import read_kitti, read_tum3d
 from runtime.cli import main as cli
 
 N = 30
-#: Recorded on this slice (default [lio]): ATE 0.223 m, 3.45 m of path. The start of the walk is its
-#: hardest part (the errors of frames 20-36 reach 0.5 m before the map pulls them back, KISS-ICP has them
-#: too); over the whole sequence the ATE is 0.15 m.
-ATE_BOUND_M = 0.30
+#: Recorded on this slice (default [lio]): ATE 0.044 m, 3.45 m of path (0.223 m before the refinement
+#: stage and the guard, whose first 20-36 frames reached 0.5 m of error); over the whole sequence the
+#: ATE is 0.045 m (was 0.15 m).
+ATE_BOUND_M = 0.08
 
 
 def test_replay_a_folder_of_pcd_scans(shared_data: Path, tmp_path: Path, capsys) -> None:

@@ -1,11 +1,12 @@
 """``[lio]``: 3D LiDAR(-inertial) odometry (``algos.odometry3d``), its 3D map and the 2D grid cut from it.
 
 The defaults are the ones measured on the shared Livox Avia keyframes (``scout bench lio3d``; README
-"3D odometry"): KISS-ICP's structure with its published defaults (voxel 1.0 m, 20 points per voxel,
-ratios 0.5 and 1.5, initial threshold 2 m, 0.1 m minimum motion), a nearest-neighbour reach of
-2 voxels (about what KISS-ICP's 27-voxel neighbourhood search reaches), and point-to-plane residuals
-where the map is flat (planarity 0.3): on those scans ATE 0.15 m against 0.21 m point-to-point, in
-fewer iterations. ``voxel_size = 0.5`` gives ATE 0.073 m at about 3x the CPU.
+"3D odometry"): KISS-ICP's structure with its published defaults (voxel 1.0 m, ratios 0.5 and 1.5,
+initial threshold 2 m, 0.1 m minimum motion), 10 points per voxel, a nearest-neighbour reach of
+2 voxels (about what KISS-ICP's 27-voxel neighbourhood search reaches), point-to-plane residuals where
+the map is flat (planarity 0.3), a refinement run with a small kernel (refine_kernel 0.1) and the guard
+(0.8 m, 0.3 m): on those scans ATE 0.045 m at about KISS-ICP's CPU (0.15 m at 1.45x before the
+refinement and the guard; without the guard 0.46 m).
 """
 
 from __future__ import annotations
