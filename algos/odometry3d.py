@@ -81,6 +81,7 @@ class Odometry3DParams:
     convergence: float
     prior_translation: float
     refine_kernel: float
+    coarse_convergence: float
     guard_deviation: float
     guard_distance: float
     keyframe_distance: float
@@ -115,7 +116,7 @@ class Odometry3D:
         self.map = VoxelMap(params.voxel_size, params.max_points_per_voxel, params.map_distance, params.map_max_points)
         self.threshold = AdaptiveThreshold(ThresholdParams(params.initial_threshold, params.min_motion, params.max_range))
         self._reg = RegisterParams(params.max_iterations, params.convergence, params.prior_translation,
-                                   params.refine_kernel)
+                                   params.refine_kernel, params.coarse_convergence)
         self.pose = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
         self.delta = np.eye(4)
         self._key_pose: Optional[np.ndarray] = None

@@ -67,6 +67,9 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("> 0: a second Gauss-Newton run from the first's result with this Geman-McClure kernel scale "
                    "(compared with squared residuals, m^2, as kernel_ratio x sigma is): down-weights the wrong "
                    "matches the first, wide kernel lets pull; 0 = one run", ge=0)] = 0.1
+    coarse_convergence: Annotated[
+        float, doc("with refine_kernel: the first run stops when a step |dx| (m and rad) is below this (it only "
+                   "has to reach the basin the refinement converges in)", gt=0)] = 0.01
     guard_deviation: Annotated[
         float, doc("a registration that moved more than this from the prediction, or hit max_iterations, is run "
                    "again from the last pose and the better fit kept (guard_distance); 0 = off", "m", ge=0)] = 0.8
