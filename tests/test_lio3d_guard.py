@@ -81,8 +81,8 @@ def _ate(scans, times, gt, **overrides) -> tuple:
 
 def test_guard_holds_the_avia_walk_where_the_unguarded_solver_jumps(shared_data: Path) -> None:
     # The whole shared walk (228 keyframes, ~10 s of CPU): without the guard frames 182 and 204 lock
-    # on 1.7-2 m off the true motion and the velocity carries the jump on (ATE 0.46 m measured); with
-    # it the walk stays within the goal (0.038 m measured; 0.079 m is issue 17's goal).
+    # on 1.7-2 m off the true motion and the velocity carries the jump on (ATE 0.41 m measured); with
+    # it the walk stays within the goal (0.039 m measured; 0.079 m is issue 17's goal).
     scans, times, gt = _scans(shared_data)
     ate, odo = _ate(scans, times, gt)
     assert ate <= 0.079 and odo.guarded > 0 and 0 < odo.guard_wins <= odo.guarded

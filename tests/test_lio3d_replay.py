@@ -15,9 +15,9 @@ from drivers.formats.poses3d import read_kitti, read_tum3d
 from runtime.cli import main as cli
 
 N = 30
-#: Recorded on this slice (default [lio]): ATE 0.044 m, 3.45 m of path (0.223 m before the refinement
+#: Recorded on this slice (default [lio]): ATE 0.032 m, 3.45 m of path (0.223 m before the refinement
 #: stage and the guard, whose first 20-36 frames reached 0.5 m of error); over the whole sequence the
-#: ATE is 0.045 m (was 0.15 m).
+#: ATE is 0.039 m (was 0.15 m).
 ATE_BOUND_M = 0.08
 
 

@@ -5,8 +5,8 @@ The defaults are the ones measured on the shared Livox Avia keyframes (``scout b
 initial threshold 2 m, 0.1 m minimum motion), 10 points per voxel, a nearest-neighbour reach of
 2 voxels (about what KISS-ICP's 27-voxel neighbourhood search reaches), point-to-plane residuals where
 the map is flat (planarity 0.3), a refinement run with a small kernel (refine_kernel 0.1) and the guard
-(0.8 m, 0.3 m): on those scans ATE 0.045 m at about KISS-ICP's CPU (0.15 m at 1.45x before the
-refinement and the guard; without the guard 0.46 m).
+(0.8 m, 0.3 m): on those scans ATE 0.039 m at 0.91x KISS-ICP's CPU (0.15 m at 1.45x before the
+refinement and the guard; without the guard 0.41 m).
 """
 
 from __future__ import annotations
