@@ -57,8 +57,9 @@ class Registration:
 
 
 def _weights(r2: np.ndarray, kernel: float) -> np.ndarray:
-    """Geman-McClure weights ``k^2 / (k + r^2)^2``, scaled by ``k^2`` so a perfect match weighs 1
-    (the scale cancels in the step and the covariance; it gives the prior a unit: inlier points)."""
+    """Geman-McClure weights ``k^2 / (k + r^2)^2`` (KISS-ICP's form): a perfect match weighs 1 (a
+    constant scale cancels in the step and the covariance; this one gives the prior and ``rms`` their
+    units: inlier points, metres)."""
     if kernel <= 0:
         return np.ones(r2.shape)
     k2 = kernel * kernel

@@ -88,3 +88,15 @@ def test_guard_holds_the_avia_walk_where_the_unguarded_solver_jumps(shared_data:
     assert ate <= 0.079 and odo.guarded > 0 and 0 < odo.guard_wins <= odo.guarded
     unguarded, _ = _ate(scans, times, gt, guard_deviation=0.0)
     assert unguarded > 2 * ate
+
+
+def test_kernel_weight_is_one_at_a_perfect_match() -> None:
+    # Geman-McClure weights k^2 / (k + r^2)^2 were scaled by k^2 twice (k^2 at r = 0): the reported rms
+    # grew with the kernel scale and the translation prior's "inlier-point equivalents" were off by k^2.
+    rng = np.random.default_rng(8)
+    world = _corridor(rng)
+    m = VoxelMap(0.5, 20, 100.0)
+    m.update(world, np.zeros(3))
+    src = world[rng.choice(len(world), 2000, replace=False)] + rng.normal(0, 0.01, (2000, 3))
+    rms = [register(src, m.tree(), m.points, np.eye(4), 0.5, k, RegisterParams(20, 1e-6, 0.0)).rms for k in (0.5, 5.0)]
+    assert 0.8 < rms[1] / rms[0] < 1.25, rms
