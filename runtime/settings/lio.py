@@ -1,11 +1,12 @@
 """``[lio]``: 3D LiDAR(-inertial) odometry (``algos.odometry3d``), its 3D map and the 2D grid cut from it.
 
 The defaults are the ones measured on the shared Livox Avia keyframes (``scout bench lio3d``; README
-"3D odometry"): KISS-ICP's structure with its published defaults (voxel 1.0 m, 20 points per voxel,
-ratios 0.5 and 1.5, initial threshold 2 m, 0.1 m minimum motion), a nearest-neighbour reach of
-2 voxels (about what KISS-ICP's 27-voxel neighbourhood search reaches), and point-to-plane residuals
-where the map is flat (planarity 0.3): on those scans ATE 0.15 m against 0.21 m point-to-point, in
-fewer iterations. ``voxel_size = 0.5`` gives ATE 0.073 m at about 3x the CPU.
+"3D odometry"): KISS-ICP's structure with its published defaults (voxel 1.0 m, ratios 0.5 and 1.5,
+initial threshold 2 m, 0.1 m minimum motion), 10 points per voxel, a nearest-neighbour reach of
+2 voxels (about what KISS-ICP's 27-voxel neighbourhood search reaches), point-to-plane residuals where
+the map is flat (planarity 0.3), a refinement run with a small kernel (refine_kernel 0.1) and the guard
+(0.8 m, 0.3 m): on those scans ATE 0.039 m at 0.91x KISS-ICP's CPU (0.15 m at 1.45x before the
+refinement and the guard; without the guard 0.41 m).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("frame downsampling voxel = this x voxel_size (points added to the map)", gt=0, le=4)] = 0.5
     source_voxel_ratio: Annotated[
         float, doc("registration points: frame downsampled again at this x voxel_size", gt=0, le=10)] = 1.5
-    max_points_per_voxel: Annotated[int, doc("points kept per map voxel", ge=1, le=1000)] = 20
+    max_points_per_voxel: Annotated[int, doc("points kept per map voxel", ge=1, le=1000)] = 10
     neighbour_reach: Annotated[
         float, doc("correspondences at most this x voxel_size away (and 3 sigma)", gt=0, le=10)] = 2.0
     kernel_ratio: Annotated[
@@ -57,11 +58,24 @@ class LioSettings(Section, frozen=True, kw_only=True):
                  "voxels lap after lap; ~300 bytes of peak memory a point)", ge=1000)] = 250_000
     initial_threshold: Annotated[float, doc("adaptive threshold before any motion was seen", "m", gt=0)] = 2.0
     min_motion: Annotated[float, doc("prediction deviations below this do not update the threshold", "m", ge=0)] = 0.1
-    max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame", ge=1, le=1000)] = 500
-    convergence: Annotated[float, doc("stop when a step |dx| (m and rad) is below this", gt=0)] = 1e-4
+    max_iterations: Annotated[int, doc("Gauss-Newton iteration cap per frame (both runs of refine_kernel; a frame that hits it is guarded)", ge=1, le=1000)] = 30
+    convergence: Annotated[float, doc("stop when a step |dx| (m and rad) is below this", gt=0)] = 1e-3
     prior_translation: Annotated[
         float, doc("weight of the constant-velocity prediction's translation, in matched-point equivalents "
                    "(holds the directions a corridor or one wall leaves free); 0 = none", ge=0)] = 0.0
+    refine_kernel: Annotated[
+        float, doc("> 0: a second Gauss-Newton run from the first's result with this Geman-McClure kernel scale "
+                   "(compared with squared residuals, m^2, as kernel_ratio x sigma is): down-weights the wrong "
+                   "matches the first, wide kernel lets pull; 0 = one run", ge=0)] = 0.1
+    coarse_convergence: Annotated[
+        float, doc("with refine_kernel: the first run stops when a step |dx| (m and rad) is below this (it only "
+                   "has to reach the basin the refinement converges in)", gt=0)] = 0.01
+    guard_deviation: Annotated[
+        float, doc("a registration that moved more than this from the prediction, or hit max_iterations, is run "
+                   "again from the last pose and the better fit kept (guard_distance); 0 = off", "m", ge=0)] = 0.8
+    guard_distance: Annotated[
+        float, doc("the guard ranks two poses by the mean squared distance of the registration points to the map, "
+                   "each distance capped at this", "m", gt=0)] = 0.3
     keyframe_distance: Annotated[
         float, doc("the map takes a frame after this much motion since the last (0 and angle 0: every frame)", "m",
                    ge=0)] = 0.0
