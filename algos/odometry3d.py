@@ -207,12 +207,19 @@ class Odometry3D:
             self.p.keyframe_angle > 0 and turned >= self.p.keyframe_angle)
 
     def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None,
-                time_scaled: bool = False, imu_motion: Optional[ImuMotion] = None) -> Frame3D:
+                time_scaled: bool = False, imu_motion: Optional[ImuMotion] = None,
+                start: Optional[np.ndarray] = None) -> Frame3D:
         """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it);
         ``time_scaled``: the frames are samples of a continuous stream; ``imu_motion``: the IMU's
-        motion since the last frame (see :meth:`prediction`)."""
+        motion since the last frame (see :meth:`prediction`); ``start``: the registration's start in
+        place of the prediction (a lost odometry's relocalisation, :mod:`algos.relocalise3d`)."""
         frame, source, fi = self.preprocess(points)
         pred = self.prediction(imu_rotation, stamp if time_scaled else None, imu_motion if time_scaled else None)
+        if start is not None:
+            # the held pose moves with the start's correction, so the last motion (deskew, velocity)
+            # is the carrier's, not the jump back onto the map
+            self.pose = start @ se3.inv(pred) @ self.pose
+            pred = start
         sigma = self.threshold.sigma
         rejected = False
         if self.map.empty:
@@ -254,6 +261,14 @@ class Odometry3D:
         self.stamps.append(float(stamp))
         self.poses.append(pose)
         return Frame3D(float(stamp), pose, cov, its, n_in, rms, sigma, key, fw, fi if key else fi[:0])
+
+    def reset_map(self) -> None:
+        """Start a new local map; the next frame seeds it at the pose held (a lost odometry's
+        re-initialisation, :class:`runtime.pipeline3d.Pipeline3D`)."""
+        m = self.map
+        self.map = VoxelMap(m.voxel_size, m.cap, m.max_distance, m.max_points)
+        self.map.trimmed = m.trimmed
+        self._key_pose = None
 
     def trajectory(self) -> tuple:
         """``(stamps (N,), poses (N, 4, 4))`` so far."""

@@ -25,6 +25,7 @@ import numpy as np
 
 from algos.grid import OccupancyGrid
 from algos.odometry3d import Frame3D, ImuMotion, Odometry3D, Odometry3DParams
+from algos.relocalise3d import search_translation
 from algos.voxelmap import VoxelCloud
 from drivers.formats.atomic import TRAJECTORY
 from drivers.formats.foxglove_schemas import SessionExtras
@@ -36,6 +37,10 @@ from runtime.settings.lio import LioSettings
 from runtime.tasks.mapping.builder import grid_params
 
 CLOUD_PCD = "cloud.pcd"
+
+#: A relocalisation's start is taken only when it scores this much better than the held pose (a
+#: corridor or a flat wall scores alike along itself: the held pose, from the IMU, wins a near tie).
+RECOVER_MARGIN = 1.1
 
 
 def odometry_params(lio: LioSettings, **overrides: Any) -> Odometry3DParams:
@@ -85,16 +90,32 @@ class Pipeline3D:
         self.mapping = mapping
         self.run = Run3D(Odometry3D(odometry_params(lio), initial), VoxelCloud(lio.cloud_voxel, lio.cloud_max_points),
                          OccupancyGrid(grid_params(mapping)))
-        self.run.counters.update(frames=0, keyframes=0, empty=0)
+        self.run.counters.update(frames=0, keyframes=0, empty=0, recover_tries=0, recovered=0, map_resets=0)
+        #: rejected frames in a row, and the stamp of the last registered one (a stream's recovery)
+        self.lost_run = 0
+        self.registered_at: Optional[float] = None
+        #: stamps at which a new local map was started (session.json: where the saved cloud jumps)
+        self.map_resets_at: List[float] = []
+        self._start_tried = False
 
     def feed(self, points: np.ndarray, stamp: float, intensity: Optional[np.ndarray] = None,
              imu_rotation: Optional[np.ndarray] = None, time_scaled: bool = False,
              imu_motion: Optional[ImuMotion] = None) -> Frame3D:
         """Process one frame (sensor-frame points); CPU time of the odometry step is recorded.
         ``time_scaled``, ``imu_motion``: a continuous stream's frame and the IMU's motion since the
-        last (:meth:`algos.odometry3d.Odometry3D.prediction`)."""
+        last (:meth:`algos.odometry3d.Odometry3D.prediction`); a stream's lost odometry recovers
+        (:meth:`_recovery_start`)."""
         c0 = time.process_time()
-        f = self.run.odometry.process(points, stamp, imu_rotation, time_scaled, imu_motion)
+        odo = self.run.odometry
+        start = self._recovery_start(points, stamp, imu_rotation, imu_motion) if time_scaled else None
+        rejected_before = odo.rejected
+        f = odo.process(points, stamp, imu_rotation, time_scaled, imu_motion, start)
+        if odo.rejected > rejected_before:
+            self.lost_run += 1
+        else:
+            if self.lost_run >= self.lio.recover_after > 0:
+                self.run.counters["recovered"] += 1
+            self.lost_run, self.registered_at, self._start_tried = 0, float(stamp), False
         self.run.cpu_s.append(time.process_time() - c0)
         self.run.counters["frames"] += 1
         if f.keyframe and f.frame_world.shape[0]:
@@ -108,6 +129,36 @@ class Pipeline3D:
             self.run.counters["empty"] += 1
         return f
 
+    def _recovery_start(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray],
+                        imu_motion: Optional[ImuMotion]) -> Optional[np.ndarray]:
+        """While lost (``recover_after`` frames rejected in a row): a start for the registration found by
+        :func:`algos.relocalise3d.search_translation` around the held pose, within ``recover_speed`` x
+        the time since the last registered frame (at most ``recover_radius``), or None (the prediction
+        stands). Lost longer than ``reinit_after`` with nothing found: the local map starts anew at
+        the held pose (the frame seeds it), so the odometry tracks again, in a frame off by what it
+        lost (the saved cloud and grid keep the old part: the jump shows there and in
+        ``session.json``'s ``map_resets_at``)."""
+        c, odo = self.lio, self.run.odometry
+        if c.recover_after <= 0 or self.lost_run < c.recover_after or odo.map.empty:
+            return None
+        self.run.counters["recover_tries"] += 1
+        held = odo.prediction(imu_rotation, stamp, imu_motion)
+        lost_for = float(stamp) - self.registered_at if self.registered_at is not None else math.inf
+        radius = min(c.recover_radius, c.recover_speed * lost_for + c.recover_step)
+        _frame, source, _fi = odo.preprocess(points)
+        reinit = 0 < c.reinit_after < lost_for
+        if source.shape[0] >= odo.p.min_inliers and not (reinit and self._start_tried):
+            found = search_translation(source, odo.map.tree(), held, radius, c.recover_step, c.recover_step)
+            if found.score >= odo.p.min_inliers and found.score >= RECOVER_MARGIN * found.held_score:
+                self._start_tried = True  # past reinit_after, one found start is tried before a reset
+                return found.pose
+        if reinit:
+            self._start_tried = False
+            odo.reset_map()
+            self.map_resets_at.append(float(stamp))
+            self.run.counters["map_resets"] += 1
+        return None
+
     def save(self, folder: Union[str, Path], meta: Optional[Mapping[str, Any]] = None,
              occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> SaveResult:
         """Write the session folder (one atomic commit)."""
@@ -119,6 +170,8 @@ class Pipeline3D:
         info = dict(meta or {})
         info["lio"] = {"frames": self.run.counters["frames"], "keyframes": self.run.counters["keyframes"],
                        "rejected": self.run.odometry.rejected, "map_trimmed": self.run.odometry.map.trimmed,
+                       **{k: self.run.counters[k] for k in ("recover_tries", "recovered", "map_resets")},
+                       "map_resets_at": list(self.map_resets_at),
                        "cloud_points": len(c), "cloud_voxel_m": c.voxel, "cpu_ms_median": self.cpu_median_ms()}
         m = self.mapping  # session.mcap as in 2D ([mapping] mcap), with the voxel map as /cloud
         return save_session(folder, self.run.grid, planar, info, occupied_thresh=occupied_thresh,

@@ -147,12 +147,20 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
         samples.append((0.0, proc_memory(proc.pid).get("rss_mb", math.nan)))
         if mapping:
             await _call(sock, "map.start")
+        lio_rows: List[Dict[str, Any]] = []
+        next_lio = 0.0
         while time.monotonic() - t0 < seconds:
             await asyncio.sleep(interval)
             m = proc_memory(proc.pid)
             if not m:
                 raise RuntimeError(f"scout run exited with {proc.returncode}")
             samples.append((time.monotonic() - t0, m["rss_mb"]))
+            if profile == "lio" and samples[-1][0] >= next_lio:
+                next_lio += LIO_SAMPLE_S
+                lio_rows.append(await _lio_row(sock, samples[-1][0], m["rss_mb"]))
+        if lio_rows:
+            out["lio_by_30s"] = lio_rows
+            out["lio_heap_slope_mb_per_10min_second_half"] = _half_slope(lio_rows, "heap_in_use_mb", seconds)
         st = await _call(sock, "status")
         if mapping:
             save = await _call(sock, "map.stop", timeout=60.0)
@@ -190,6 +198,33 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
     return out
 
 
+#: The lio profile's status is sampled this often (s): what the memory in use is made of.
+LIO_SAMPLE_S = 30.0
+
+#: The ``lio`` status fields kept per sample.
+LIO_FIELDS = ("frames", "skipped", "partial", "rejected", "recovered", "map_resets", "map_points", "cloud_points",
+              "heap_in_use_mb", "heap_free_mb", "heap_trims")
+
+
+async def _lio_row(sock: str, t: float, rss_mb: float) -> Dict[str, Any]:
+    """One sample of the 3D task's structures beside the RSS: whether RSS follows the heap in use (the
+    worker trims glibc's free heap every ``[lio] heap_trim_interval``) and what grows with it."""
+    try:
+        lio = (await _call(sock, "status", timeout=5.0)).get("lio") or {}
+    except Exception as e:  # noqa: BLE001 - a busy service: the row says so, the run goes on
+        lio = {"error": str(e)}
+    return {"t_s": round(t), "rss_mb": round(rss_mb, 1), **{k: lio.get(k) for k in LIO_FIELDS if k in lio}}
+
+
+def _half_slope(rows: List[Dict[str, Any]], key: str, seconds: float) -> Optional[float]:
+    """The slope of ``key`` over the rows of the second half (MB per 10 min), None with fewer than 3."""
+    pts = [(r["t_s"], r[key]) for r in rows if r["t_s"] >= seconds / 2 and isinstance(r.get(key), (int, float))]
+    if len(pts) < 3:
+        return None
+    s = slope([p[0] for p in pts], [p[1] for p in pts])
+    return None if math.isnan(s) else round(s * 600.0, 2)
+
+
 def run(args: argparse.Namespace) -> Dict[str, Any]:
     from runtime.loop import run as run_loop
 
@@ -204,7 +239,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     out["summary"] = {p: {"peak_mb": out[p].get("peak_mb"), "budget_mb": BUDGETS_MB[p], "verdict": out[p].get("verdict"),
                           "slope_mb_per_10min": out[p].get("rss_slope_mb_per_10min_second_half"),
                           # (the lio profile has no 2D odometry: nothing to drop there)
-                          **({} if p == "lio" else {"scans_dropped": _scans_dropped(out[p])})} for p in profiles}
+                          **({"heap_in_use_slope_mb_per_10min": out[p].get("lio_heap_slope_mb_per_10min_second_half")}
+                             if p == "lio" else {"scans_dropped": _scans_dropped(out[p])})} for p in profiles}
     out["machine"] = machine()
     return out
 

@@ -70,6 +70,28 @@ class LioSettings(Section, frozen=True, kw_only=True):
         int, doc("a registration matching fewer points is rejected: the prediction is kept and the map does not "
                  "take the frame (a partial frame; fewest seen on full frames: 140 Avia, 243 Mid-360 twin)",
                  ge=0)] = 50
+    min_frame_share: Annotated[
+        float, doc("live: a frame with fewer points than this share of the fullest of the last 10 s (lost packets, "
+                   "a frame cut short on a loaded host) is not registered: the next full one is, the IMU "
+                   "propagating over the gap (counted: partial); 0 = register every frame", ge=0, le=1)] = 0.5
+    recover_after: Annotated[
+        int, doc("live: after this many rejected frames in a row the odometry is lost and each frame first "
+                 "searches the map around the held pose for a start (counted: recover_tries, recovered); "
+                 "0 = never", ge=0)] = 3
+    recover_radius: Annotated[
+        float, doc("the search's radius: recover_speed x the time since the last registered frame, at most "
+                   "this", "m", gt=0, le=50)] = 5.0
+    recover_speed: Annotated[float, doc("how fast the carrier may have moved while lost", "m/s", gt=0)] = 1.5
+    recover_step: Annotated[float, doc("the search grid's spacing (level offsets) and its match reach", "m",
+                                       gt=0.05, le=5)] = 0.5
+    reinit_after: Annotated[
+        float, doc("live: lost this long (no frame registered) and the search found nothing: a new local map "
+                   "is started at the held pose (counted: map_resets; the saved cloud and grid keep the old "
+                   "part, so they show the jump); 0 = never", "s", ge=0)] = 5.0
+    heap_trim_interval: Annotated[
+        float, doc("live: every this many seconds (frame time) and after a save the worker gives glibc's free "
+                   "heap back to the system (malloc_trim; Linux/glibc only), so RSS follows the memory in use, "
+                   "not the heap's high-water mark; 0 = never", "s", ge=0)] = 60.0
     # -- outputs -----------------------------------------------------------------------------------
     cloud_voxel: Annotated[float, doc("cloud.pcd keeps one point per voxel of this size", "m", gt=0.01)] = 0.2
     cloud_max_points: Annotated[

@@ -55,6 +55,7 @@ from algos.deskew3d import deskew, gravity_start, imu_motion, motion_rates
 from algos.odometry3d import Frame3D
 from drivers.formats import atomic
 from drivers.formats.poses3d import rotations_to_quat
+from runtime import heap
 from runtime.aio import wait_event
 from runtime.messages import ImuSample, Odometry, PointCloud
 from runtime.pipeline3d import Pipeline3D
@@ -78,6 +79,11 @@ TOPIC = "odom.lio"
 #: How far (s) the IMU samples may fall short of a frame's ends and still cover it (two IMU periods).
 COVER_SLACK = 0.01
 
+#: The window (s) whose fullest frame a frame's point count is compared with (``[lio] min_frame_share``):
+#: long enough to span a stretch of partial frames, short enough to follow a sensor that sees less
+#: (facing the sky, a closer wall cut by ``max_range``) within seconds.
+FULL_WINDOW = 10.0
+
 #: A frame does not wait for the IMU when its newest sample is older than this (s) before the frame's
 #: end: the IMU is off or down, and every frame would otherwise wait ``max_imu_wait`` for nothing.
 IMU_QUIET = 1.0
@@ -95,7 +101,13 @@ class LioRunner:
         self.pipe: Optional[Pipeline3D] = None
         self.prev_ref: Optional[float] = None
         self.counters: Dict[str, int] = {"frames": 0, "skipped": 0, "deskew_imu": 0, "deskew_cv": 0,
-                                         "waiting_still": 0}
+                                         "waiting_still": 0, "partial": 0, "heap_trims": 0}
+        #: the frame time of the last heap trim (``[lio] heap_trim_interval``)
+        self.trimmed_at: Optional[float] = None
+        #: glibc's heap after the last trim (:func:`runtime.heap.heap_info`; {} before the first)
+        self.heap: Dict[str, float] = {}
+        #: ``(last point time, point count)`` of the frames of the last :data:`FULL_WINDOW` s
+        self.sizes: Deque[Tuple[float, int]] = collections.deque()
         self.session: str = ""
         self.last_cpu_ms = 0.0
 
@@ -115,7 +127,8 @@ class LioRunner:
         return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows]), np.stack([r[2] for r in rows])
 
     def process(self, cloud: PointCloud) -> Optional[Frame3D]:
-        """Deskew and register one frame (worker thread); None while waiting for the still start."""
+        """Deskew and register one frame (worker thread); None while waiting for the still start, and
+        for a partial frame (:meth:`_partial`: not registered)."""
         if self.pipe is None:
             if not self.lio.use_imu:
                 self.pipe, self.bias = Pipeline3D(self.lio, self.mapping), np.zeros(3)
@@ -126,6 +139,9 @@ class LioRunner:
         xyz = np.asarray(cloud.xyz, dtype=np.float64)
         ts = float(cloud.stamp) + np.asarray(cloud.time_offsets, dtype=np.float64)
         t_ref = float(ts.max()) if ts.size else float(cloud.stamp)
+        if self._partial(t_ref, xyz.shape[0]):
+            self.counters["partial"] += 1
+            return None
         odo = self.pipe.run.odometry
         dt_prev = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
         v, w = motion_rates(odo.delta, dt_prev)
@@ -149,7 +165,34 @@ class LioRunner:
         self.prev_ref = t_ref
         self.counters["frames"] += 1
         self.last_cpu_ms = (time.process_time() - c0) * 1000.0
+        if self.trimmed_at is None:
+            self.trimmed_at = t_ref
+        elif 0 < self.lio.heap_trim_interval <= t_ref - self.trimmed_at:
+            self.trim_heap()
+            self.trimmed_at = t_ref
         return f
+
+    def trim_heap(self) -> None:
+        """Give glibc's free heap back (:func:`runtime.heap.trim`; outside the frame's CPU figure) and
+        note what the heap holds then (status ``heap_in_use_mb``, ``heap_free_mb``)."""
+        if self.lio.heap_trim_interval <= 0:
+            return
+        heap.trim()
+        self.counters["heap_trims"] += 1
+        self.heap = heap.heap_info() or {}
+
+    def _partial(self, t_ref: float, n: int) -> bool:
+        """Whether a frame of ``n`` points is partial: fewer than ``[lio] min_frame_share`` of the
+        fullest frame of the last :data:`FULL_WINDOW` s. Why it waits for the next full frame: a
+        partial frame (packets lost, a frame cut short on a loaded host; some of one packet) matches
+        too little, is rejected, and a run of them held the pose while the carrier walked on, so the
+        first full frame after was predicted metres off and locked onto the wrong place (issue 17).
+        Skipped, it leaves a gap that the IMU propagates over, as a frame skipped latest-wins."""
+        self.sizes.append((t_ref, n))
+        while self.sizes and self.sizes[0][0] < t_ref - FULL_WINDOW:
+            self.sizes.popleft()
+        share = self.lio.min_frame_share
+        return share > 0 and n < share * max(s[1] for s in self.sizes)
 
     def message(self, f: Frame3D, cloud: PointCloud) -> Odometry:
         """The ``odom.lio`` message of frame ``f``: pose in the gravity-aligned start frame
@@ -188,12 +231,14 @@ class LioRunner:
                        self.mapping.occupied_thresh, self.mapping.free_thresh)
         atomic.point_latest(maps_dir, folder)
         self.session = str(folder)
+        self.trim_heap()  # the save's encoded files are garbage now
         return self.session
 
     def snapshot(self) -> Dict[str, Any]:
         out: Dict[str, Any] = dict(self.counters)
         out["session"] = self.session
         out["cpu_ms_last"] = round(self.last_cpu_ms, 2)
+        out.update({f"heap_{k}": v for k, v in self.heap.items()})
         if self.pipe is not None:
             out["cpu_ms_median"] = round(self.pipe.cpu_median_ms(), 2)
             out["map_points"] = len(self.pipe.run.odometry.map)
@@ -201,6 +246,8 @@ class LioRunner:
             out["map_trimmed"] = self.pipe.run.odometry.map.trimmed  # dropped by [lio] map_max_points
             out["cloud_points"] = len(self.pipe.run.cloud)
             out["cloud_voxel_m"] = self.pipe.run.cloud.voxel  # grown from [lio] cloud_voxel at the cap
+            for k in ("recover_tries", "recovered", "map_resets"):  # a lost odometry's recovery (Pipeline3D)
+                out[k] = self.pipe.run.counters[k]
         return out
 
 
