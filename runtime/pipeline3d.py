@@ -146,8 +146,10 @@ class Pipeline3D:
         lost_for = float(stamp) - self.registered_at if self.registered_at is not None else math.inf
         radius = min(c.recover_radius, c.recover_speed * lost_for + c.recover_step)
         _frame, source, _fi = odo.preprocess(points)
+        if source.shape[0] < odo.p.min_inliers:
+            return None  # too few points to find the map with, or to seed a new one
         reinit = 0 < c.reinit_after < lost_for
-        if source.shape[0] >= odo.p.min_inliers and not (reinit and self._start_tried):
+        if not (reinit and self._start_tried):
             found = search_translation(source, odo.map.tree(), held, radius, c.recover_step, c.recover_step)
             if found.score >= odo.p.min_inliers and found.score >= RECOVER_MARGIN * found.held_score:
                 self._start_tried = True  # past reinit_after, one found start is tried before a reset

@@ -15,7 +15,9 @@ from __future__ import annotations
 import itertools
 from typing import Sequence, Set
 
+import msgspec
 import numpy as np
+import pytest
 
 from algos import se3
 from algos.deskew3d import imu_motion
@@ -65,17 +67,26 @@ def test_irregular_skips_do_not_throw_the_walk_off() -> None:
     assert r.score["ate_rmse_m"] <= 0.05, r.score
 
 
-def test_lost_packets_and_skips_through_a_corner() -> None:
+@pytest.mark.parametrize("min_frame_share", [0.0, LioSettings().min_frame_share])
+def test_lost_packets_and_skips_through_a_corner(min_frame_share: float) -> None:
     # The same gaps over the first corner (the walker stops, turns 3 rad/s, walks on) with 0.7 s of
     # every 2 s of point packets lost (a twin behind its backlog bound, as on a loaded host): partial
-    # frames, some of one packet. Measured: ATE 0.071 m (max 0.30 m), 3 frames rejected; with the
-    # time-scaled constant velocity alone (no IMU propagation) 2.62 m (max 8.5 m); with the IMU's
-    # vertical channel propagated too 1.89 m (the height ran away once a registration after a
-    # partial frame set the velocity).
+    # frames, some of one packet. Every frame registered (min_frame_share 0): ATE 0.071 m (max
+    # 0.30 m), 3 frames rejected; with the time-scaled constant velocity alone (no IMU propagation)
+    # 2.62 m (max 8.5 m); with the IMU's vertical channel propagated too 1.89 m (the height ran away
+    # once a registration after a partial frame set the velocity). With the default min_frame_share
+    # the 3 partial frames are not registered: ATE 0.014 m (max 0.043 m).
     keep = _keep([14, 3, 15, 1, 5], start=40)
-    r = run_walk(demo_profile_config(), 16.0, lambda i, t: i in keep, lost=lambda t: t > 4.0 and t % 2.0 < 0.7)
-    assert r.runner.pipe is not None and r.runner.pipe.run.odometry.rejected >= 1
-    assert r.score["ate_rmse_m"] <= 0.15, r.score
+    cfg = demo_profile_config()
+    lio = msgspec.structs.replace(cfg.lio, min_frame_share=min_frame_share)
+    r = run_walk(cfg, 16.0, lambda i, t: i in keep, lio=lio, lost=lambda t: t > 4.0 and t % 2.0 < 0.7)
+    assert r.runner.pipe is not None
+    if min_frame_share:
+        assert r.runner.counters["partial"] >= 1 and r.runner.pipe.run.odometry.rejected == 0
+        assert r.score["ate_rmse_m"] <= 0.05, r.score
+    else:
+        assert r.runner.pipe.run.odometry.rejected >= 1
+        assert r.score["ate_rmse_m"] <= 0.15, r.score
     assert float(np.abs(r.runner.pipe.run.odometry.pose[2, 3])) < 0.3  # height held
 
 
