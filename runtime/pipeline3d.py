@@ -120,6 +120,7 @@ class Pipeline3D:
         self.run.counters["frames"] += 1
         if f.keyframe and f.frame_world.shape[0]:
             self.run.counters["keyframes"] += 1
+        if f.keyframe and f.frame_world.shape[0] and not self.map_resets_at:  # (see _recovery_start)
             inten = None if intensity is None else np.asarray(intensity)[f.frame_index]
             self.run.cloud.add(f.frame_world, inten)
             r, a = band_scan(f.frame_world, f.pose[:3, 3], self.lio.grid_z_min, self.lio.grid_z_max)
@@ -135,9 +136,10 @@ class Pipeline3D:
         :func:`algos.relocalise3d.search_translation` around the held pose, within ``recover_speed`` x
         the time since the last registered frame (at most ``recover_radius``), or None (the prediction
         stands). Lost longer than ``reinit_after`` with nothing found: the local map starts anew at
-        the held pose (the frame seeds it), so the odometry tracks again, in a frame off by what it
-        lost (the saved cloud and grid keep the old part: the jump shows there and in
-        ``session.json``'s ``map_resets_at``)."""
+        the held pose (the frame seeds it), so the odometry (``odom.lio``, the trajectory) tracks
+        again, in a frame off by what it lost. The saved cloud and grid take no frame after that:
+        they would show every wall twice, offset by that error (a Nav2 map with ghost walls), and
+        grow with every reset (``session.json``'s ``map_resets_at`` says from when they stopped)."""
         c, odo = self.lio, self.run.odometry
         if c.recover_after <= 0 or self.lost_run < c.recover_after or odo.map.empty:
             return None

@@ -103,6 +103,7 @@ def test_lost_too_long_starts_a_new_local_map() -> None:
         pipe.feed(room[:30], 0.1 * k, time_scaled=True)
         k += 1
     assert pipe.run.counters["map_resets"] == 0  # a sliver neither finds the map nor seeds a new one
+    cloud = len(pipe.run.cloud)
     rejected = odo.rejected
     f = pipe.feed(room, 0.1 * k, time_scaled=True)  # the held pose is right: nothing scores better
     assert pipe.run.counters["map_resets"] == 1 and pipe.map_resets_at == [0.1 * k] and f.keyframe
@@ -111,3 +112,4 @@ def test_lost_too_long_starts_a_new_local_map() -> None:
         f = pipe.feed(room, 0.1 * (k + j), time_scaled=True)
         assert f.keyframe
     assert odo.rejected == rejected and pipe.lost_run == 0
+    assert len(pipe.run.cloud) == cloud  # the saved cloud took no frame of the new map

@@ -73,7 +73,7 @@ class LioSettings(Section, frozen=True, kw_only=True):
     min_frame_share: Annotated[
         float, doc("live: a frame with fewer points than this share of the fullest of the last 10 s (lost packets, "
                    "a frame cut short on a loaded host) is not registered: the next full one is, the IMU "
-                   "propagating over the gap (counted: partial); 0 = register every frame", ge=0, le=1)] = 0.5
+                   "propagating over the gap (counted: partial); 0 = register every frame", ge=0, le=1)] = 0.25
     recover_after: Annotated[
         int, doc("live: after this many rejected frames in a row the odometry is lost and each frame first "
                  "searches the map around the held pose for a start (counted: recover_tries, recovered); "
@@ -86,8 +86,8 @@ class LioSettings(Section, frozen=True, kw_only=True):
                                        gt=0.05, le=5)] = 0.5
     reinit_after: Annotated[
         float, doc("live: lost this long (no frame registered) and the search found nothing: a new local map "
-                   "is started at the held pose (counted: map_resets; the saved cloud and grid keep the old "
-                   "part, so they show the jump); 0 = never", "s", ge=0)] = 5.0
+                   "is started at the held pose (counted: map_resets; the odometry goes on in a frame off by what "
+                   "it lost, so the saved cloud and grid take no more frames); 0 = never", "s", ge=0)] = 5.0
     heap_trim_interval: Annotated[
         float, doc("live: every this many seconds (frame time) and after a save the worker gives glibc's free "
                    "heap back to the system (malloc_trim; Linux/glibc only), so RSS follows the memory in use, "
