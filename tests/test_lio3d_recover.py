@@ -18,6 +18,7 @@ from functools import lru_cache
 
 import msgspec
 import numpy as np
+from scipy.spatial import cKDTree
 
 from algos import se3
 from algos.relocalise3d import level_offsets, search_translation
@@ -71,8 +72,6 @@ def test_a_lost_odometry_finds_the_map_again() -> None:
 def test_search_finds_a_known_offset_and_ties_go_to_the_held_pose() -> None:
     rng = np.random.default_rng(5)
     room = _room(rng, 30000)
-    from scipy.spatial import cKDTree  # noqa: PLC0415 - only this test builds a tree by hand
-
     tree = cKDTree(room)
     truth = np.eye(4)
     truth[:3, :3] = se3.so3_exp(np.array([0.0, 0.0, 0.4]))
