@@ -30,8 +30,14 @@ class _Mallinfo2(ctypes.Structure):
 def _libc() -> Optional[Any]:
     if not sys.platform.startswith("linux"):
         return None
+    # glibc's soname first: ctypes.util.find_library runs ldconfig (a subprocess) at import time.
     try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        pass
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name) if name else None
     except OSError:
         return None
 
