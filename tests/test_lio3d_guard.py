@@ -4,6 +4,7 @@ locks on the wrong side of a structure is registered again from the last pose an
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Tuple
 
 import numpy as np
 import pytest
@@ -34,12 +35,17 @@ def _corridor(rng: np.random.Generator) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def test_fit_score_ranks_the_true_pose_first() -> None:
-    rng = np.random.default_rng(3)
+def _map_and_scan(seed: int) -> Tuple[VoxelMap, np.ndarray]:
+    """The corridor in a voxel map, and 2000 of its points with 1 cm noise as the scan."""
+    rng = np.random.default_rng(seed)
     world = _corridor(rng)
     m = VoxelMap(0.5, 20, 100.0)
     m.update(world, np.zeros(3))
-    src = world[rng.choice(len(world), 2000, replace=False)] + rng.normal(0, 0.01, (2000, 3))
+    return m, world[rng.choice(len(world), 2000, replace=False)] + rng.normal(0, 0.01, (2000, 3))
+
+
+def test_fit_score_ranks_the_true_pose_first() -> None:
+    m, src = _map_and_scan(3)
     true = np.eye(4)
     shifted = np.eye(4)
     shifted[0, 3] = 2.0  # one pillar on: the pillars line up, the end wall and the recess do not
@@ -93,10 +99,6 @@ def test_guard_holds_the_avia_walk_where_the_unguarded_solver_jumps(shared_data:
 def test_kernel_weight_is_one_at_a_perfect_match() -> None:
     # Geman-McClure weights k^2 / (k + r^2)^2 were scaled by k^2 twice (k^2 at r = 0): the reported rms
     # grew with the kernel scale and the translation prior's "inlier-point equivalents" were off by k^2.
-    rng = np.random.default_rng(8)
-    world = _corridor(rng)
-    m = VoxelMap(0.5, 20, 100.0)
-    m.update(world, np.zeros(3))
-    src = world[rng.choice(len(world), 2000, replace=False)] + rng.normal(0, 0.01, (2000, 3))
+    m, src = _map_and_scan(8)
     rms = [register(src, m.tree(), m.points, np.eye(4), 0.5, k, RegisterParams(20, 1e-6, 0.0)).rms for k in (0.5, 5.0)]
     assert 0.8 < rms[1] / rms[0] < 1.25, rms
