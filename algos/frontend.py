@@ -147,6 +147,11 @@ def after_gap(dt: float, prm: FrontEndParams) -> bool:
     return prm.gap > 0.0 and dt > prm.gap
 
 
+def recovering(prm: FrontEndParams) -> bool:
+    """Is the recovery after rejected matches on (both ``recover_window_*`` set)?"""
+    return prm.recover_window_xy > 0.0 and prm.recover_window_yaw > 0.0
+
+
 def search_window(dt: float, failed_run: int, prm: FrontEndParams) -> Optional[Tuple[float, float]]:
     """The (xy, yaw) half-widths of a wider search than the normal one, or None.
 
@@ -160,7 +165,7 @@ def search_window(dt: float, failed_run: int, prm: FrontEndParams) -> Optional[T
     *because* the robot turns (15-20 deg per scan there), so the turn missed grows with the run."""
     if after_gap(dt, prm):
         return prm.gap_window_xy, prm.gap_window_yaw
-    if failed_run > 0 and prm.recover_window_xy > 0.0 and prm.recover_window_yaw > 0.0:
+    if failed_run > 0 and recovering(prm):
         return prm.recover_window_xy, min(math.pi, prm.recover_window_yaw * failed_run)
     return None
 
@@ -196,4 +201,4 @@ class CorrelativeSearch:
         return correlative.match(map_points, pts, guess, s, grid=self._grid)
 
 
-__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful", "prefer_correlative", "search_window"]
+__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful", "prefer_correlative", "recovering", "search_window"]

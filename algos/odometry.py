@@ -39,7 +39,7 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
-from algos.frontend import CorrelativeSearch, after_gap, doubtful, prefer_correlative, search_window
+from algos.frontend import CorrelativeSearch, after_gap, doubtful, prefer_correlative, recovering, search_window
 from algos.icp import IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -94,9 +94,7 @@ class LaserOdometry:
         self._failed_run = 0
         self._last_match: Optional[Tuple[float, np.ndarray]] = None  # (stamp, pose) of the last accepted match
         self.archive: List[Keyframe] = []
-        self._arch_pos: List[Tuple[float, float, float]] = []
-        self._arch_idx: List[int] = []
-        self._arch_rows = ArchiveRows()
+        self._arch_rows = ArchiveRows()  # the archive's poses and indices, as arrays
         self._rev_key: Tuple[int, ...] = ()
         self._rev_ref: Optional[Reference] = None
         self._rev_ok = False
@@ -182,8 +180,7 @@ class LaserOdometry:
         of the coasted run, and the next guess would turn (or move) by it once more."""
         assert self.stamp is not None
         fe = self.params.frontend
-        if (matched and self._failed_run > 0 and self._last_match is not None and fe.enabled
-                and fe.recover_window_xy > 0.0 and fe.recover_window_yaw > 0.0):
+        if matched and self._failed_run > 0 and self._last_match is not None and fe.enabled and recovering(fe):
             return self._last_match
         return self.stamp, self.pose
 
@@ -372,8 +369,8 @@ class LaserOdometry:
             return
         if self.map_odom is not None:  # archived at its place in the back end's map frame
             kf = _moved(kf, self.map_odom)
-        if self._arch_pos:
-            p = self._arch_rows.arrays(self._arch_pos, self._arch_idx)[0]
+        if len(self._arch_rows):
+            p = self._arch_rows.arrays()[0]
             d2 = (p[:, 0] - kf.pose[0]) ** 2 + (p[:, 1] - kf.pose[1]) ** 2
             near = d2 < prm.revisit_spacing * prm.revisit_spacing
             if np.any(near):
@@ -381,13 +378,9 @@ class LaserOdometry:
                 if np.any(dth < prm.revisit_angle):
                     return
         self.archive.append(kf)
-        self._arch_pos.append((float(kf.pose[0]), float(kf.pose[1]), float(kf.pose[2])))
-        self._arch_idx.append(kf.index)
-        self._arch_rows.append(self._arch_pos[-1], kf.index)
+        self._arch_rows.append(kf.pose, kf.index)
         while len(self.archive) > prm.revisit_max_archive:
             self.archive.pop(0)
-            self._arch_pos.pop(0)
-            self._arch_idx.pop(0)
             self._arch_rows.popleft()
 
     def _revisit(self) -> List[Keyframe]:
@@ -395,7 +388,7 @@ class LaserOdometry:
         prm = self.params
         if prm.revisit_keyframes <= 0 or not self.archive:
             return []
-        p, arch_idx = self._arch_rows.arrays(self._arch_pos, self._arch_idx)
+        p, arch_idx = self._arch_rows.arrays()
         here = self.pose if self.map_odom is None else se2.compose(self.map_odom, self.pose)
         d2 = (p[:, 0] - here[0]) ** 2 + (p[:, 1] - here[1]) ** 2
         old = arch_idx <= self.scans - prm.revisit_min_age
@@ -463,7 +456,7 @@ class LaserOdometry:
         its odom pose, solves keep first visits in place) and goes back to odom on None."""
         if correction is None and self.map_odom is not None:
             self.archive = [_moved(k, se2.inverse(self.map_odom)) for k in self.archive]
-            self._arch_pos = [(float(k.pose[0]), float(k.pose[1]), float(k.pose[2])) for k in self.archive]
+            self._arch_rows.set_poses(np.array([k.pose for k in self.archive]))
         self.map_odom = None if correction is None else np.asarray(correction, dtype=np.float64).reshape(3).copy()
         self._map_epoch += 1
         self._rev_ref = None  # and the archive leaves the map until a snap against it is tried, at the next keyframe

@@ -35,11 +35,12 @@ def test_archive_rows_mirror_the_lists(ops) -> None:
             pos.pop(0)
             idx.pop(0)
             rows.popleft()
-        else:  # the lists replaced wholesale, the mirror not told: it must notice
+        else:  # every pose moved at once (the archive into another frame)
             pos = [(a + 1.0, b, c) for a, b, c in pos]
-            idx = list(idx)
+            rows.set_poses(np.array(pos))
+        assert len(rows) == len(pos)
         if pos:
-            p, k = rows.arrays(pos, idx)
+            p, k = rows.arrays()
             assert np.array_equal(p, np.array(pos)) and p.dtype == np.float64
             assert np.array_equal(k, np.array(idx)) and k.dtype == np.array(idx).dtype
 

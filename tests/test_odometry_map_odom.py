@@ -86,4 +86,4 @@ def test_a_new_graph_takes_the_archive_back_to_odom() -> None:
     np.testing.assert_array_equal(od.pose, pose)  # the odometry's own pose never moves
     for b, k in zip(before, od.archive):
         np.testing.assert_allclose(se2.compose(c, k.pose)[:2], b[:2], atol=1e-9)
-    np.testing.assert_allclose(np.array(od._arch_pos)[:, :2], np.array([k.pose[:2] for k in od.archive]))  # noqa: SLF001
+    np.testing.assert_allclose(od._arch_rows.arrays()[0][:, :2], np.array([k.pose[:2] for k in od.archive]))  # noqa: SLF001
