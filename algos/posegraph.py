@@ -90,6 +90,8 @@ class PoseGraph:
     ekind: List[int] = field(default_factory=list)
     egate: List[np.ndarray] = field(default_factory=list)
     last: SolveStats = field(default_factory=SolveStats)
+    #: how many of the edges are loops (callers ask per scan: "is there a loop yet?")
+    loops: int = 0
 
     # -- building ----------------------------------------------------------------------------------
     def add_node(self, pose: Sequence[float]) -> int:
@@ -114,6 +116,7 @@ class PoseGraph:
         self.ez.append(np.array([float(v) for v in z], dtype=np.float64))
         self.eo.append(0.5 * (om + om.T))
         self.ekind.append(int(kind))
+        self.loops += int(kind) == LOOP
         g = om if gate_information is None else np.asarray(gate_information, dtype=np.float64).reshape(3, 3)
         self.egate.append(0.5 * (g + g.T))
         return len(self.ei) - 1
@@ -125,7 +128,7 @@ class PoseGraph:
         return len(self.poses)
 
     def loop_count(self) -> int:
-        return int(sum(1 for k in self.ekind if k == LOOP))
+        return self.loops
 
     # -- residuals ---------------------------------------------------------------------------------
     def _arrays(self):  # type: ignore[no-untyped-def]

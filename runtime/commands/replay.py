@@ -117,11 +117,16 @@ def replay(
     realtime: bool = False,
     progress: Optional[Progress] = None,
     hooks: Optional[List[Callable[..., None]]] = None,
+    on_pipeline: Optional[Callable[[Any], None]] = None,
 ) -> Dict[str, Any]:
-    """Run the pipeline over ``source``; returns the trajectory (``stamps``, ``poses``) and stats."""
+    """Run the pipeline over ``source``; returns the trajectory (``stamps``, ``poses``) and stats.
+    ``on_pipeline`` gets the :class:`runtime.pipeline2d.Pipeline2D` before the first scan (for a hook
+    that talks back to the odometry)."""
     from runtime.pipeline2d import Pipeline2D
 
     pipe = Pipeline2D(cfg.odometry, cfg.deskew)
+    if on_pipeline is not None:
+        on_pipeline(pipe)
     for h in hooks or []:
         pipe.on_registered.append(h)
     stamps: List[float] = []
@@ -241,15 +246,25 @@ def _replay_2d(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
 
     def map_hook(reg: Any) -> None:
         t = time.perf_counter()
-        mapper.add(reg)  # type: ignore[union-attr]
+        # once the graph has a loop, _finish_slam rebuilds the grid from its nodes: no need to grow it
+        mapper.add(reg, integrate_grid=backend is None or not backend.closer.graph.loop_count())  # type: ignore[union-attr]
         map_time[0] += time.perf_counter() - t
 
     hooks: List[Callable[..., None]] = [map_hook] if mapper is not None else []
+    pipe_box: List[Any] = []
     if backend is not None:
-        hooks.append(backend.add)
+        def slam_hook(reg: Any) -> None:
+            # [slam] feed_odometry: the graph's map->odom to the odometry after each solve, as live
+            # (there through the loop, before the odometry's next scan; here before the next scan too)
+            if backend.add(reg) and cfg.slam.feed_odometry:
+                c = backend.odometry_correction()
+                if c is not None:
+                    pipe_box[0].odometry.set_map_odom(c)
+
+        hooks.append(slam_hook)
     try:
         res = replay(source, cfg, realtime=args.realtime, progress=Progress.for_stream(args.progress, "scout replay"),
-                     hooks=hooks)
+                     hooks=hooks, on_pipeline=pipe_box.append)
     except (OSError, EOFError) as e:  # unreadable / truncated compressed stream
         print(f"scout replay: {path}: read error: {e}", file=sys.stderr)
         return 1

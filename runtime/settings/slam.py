@@ -55,7 +55,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     node_cover_xy: Annotated[float, doc("a node within this of an older node (by the graph, loop_min_travel back) keeps only its pose: no scan, no loop points (0 = keep all)", "m", ge=0)] = 0.4
     node_cover_yaw: Annotated[float, doc("... and within this turn of it", "rad", ge=0)] = 0.35
     max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~9 KB a node at 1440 beams: its ranges and 360 points)", ge=0)] = 3000
-    feed_odometry: Annotated[bool, doc("live and soak-offline: hand the odometry the graph's map->odom after each solve, so its revisit archive is kept and looked up at the graph's places (it stops following the odometry's drift); scout replay does not")] = False
+    feed_odometry: Annotated[bool, doc("hand the odometry the graph's map->odom after each solve (live, scout replay, soak-offline), so its revisit archive is kept and looked up at the graph's places (it stops following the odometry's drift)")] = False
     rebuild_min_shift: Annotated[float, doc("live: rebuild the grid after a solve moved a node this far from where the live grid has it", "m", gt=0)] = 0.1
     rebuild_min_interval: Annotated[float, doc("live: at most one grid rebuild per this much time of the data (a rebuild integrates every kept node scan: ~1 s at 600 on this VM)", "s", ge=0)] = 30.0
     optimize_every: Annotated[int, doc("re-optimise at most every this many nodes after a new loop", ge=1)] = 10

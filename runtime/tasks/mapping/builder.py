@@ -167,11 +167,18 @@ class OfflineMapper(MapBuilder):
     """The map of an offline pipeline (``scout replay``, benchmarks): ``pipeline.on_registered.append(
     mapper.add)``, then :meth:`save` writes the session files into a folder."""
 
-    def add(self, reg: RegisteredScan) -> bool:
-        """Map one registered scan; False when it was refused or had no usable beam."""
+    def add(self, reg: RegisteredScan, integrate_grid: bool = True) -> bool:
+        """Map one registered scan; False when it was refused or had no usable beam.
+
+        ``integrate_grid`` False: the scan joins the trajectory and the kept scans but not the grid,
+        for a caller that will replace the grid anyway (a replay whose graph has a loop rebuilds it
+        from the corrected nodes at the end: the scans integrated after the first loop were ~8 % of
+        a ``carmen-slam`` mit-csail replay's CPU, thrown away)."""
         pose = self.accept(reg)
         if pose is None:
             return False
+        if not integrate_grid:
+            return True
         done = integrate(self.grid, reg.scan, self.placed(pose))
         return done is not None and not isinstance(done, tuple)
 
