@@ -511,27 +511,52 @@ class LoopCloser:
             self.optimize(self.params.final_iterations)
 
     def trajectory(self) -> np.ndarray:
-        """Corrected pose of every scan added, in order ``(N, 3)``."""
+        """Corrected pose of every scan added, in order ``(N, 3)`` (see :meth:`_carried`)."""
         if self.scans is None:
             raise RuntimeError("this LoopCloser keeps no per-scan links (per_scan=False): use correct()")
         if not len(self.scans):
             return np.zeros((0, 3))
         idx, off = self.scans.arrays()
-        return se2.compose(self.graph.pose_array()[idx], off)
+        return self._carried(idx, off)
 
     def correct(self, stamps: np.ndarray, odom_poses: np.ndarray) -> np.ndarray:
-        """Corrected poses ``(N, 3)`` of any odom-frame poses stamped ``stamps``: each is carried by
-        the correction of the newest node not after it (the first node before the first), as
-        :meth:`trajectory` does for the scans given to :meth:`add`. For a caller that keeps every
-        pose itself while this closer may have seen only some of the scans (a live worker that
-        skips scans when it falls behind)."""
+        """Corrected poses ``(N, 3)`` of any odom-frame poses stamped ``stamps``: each hangs from the
+        newest node not after it (the first node before the first), as :meth:`trajectory` does for
+        the scans given to :meth:`add`. For a caller that keeps every pose itself while this closer
+        may have seen only some of the scans (a live worker that skips scans when it falls behind)."""
         P = np.asarray(odom_poses, dtype=np.float64).reshape(-1, 3)
         if not self.nodes or P.shape[0] == 0:
             return P.copy()
         ns = np.array([n.stamp for n in self.nodes])
         k = np.clip(np.searchsorted(ns, np.asarray(stamps, dtype=np.float64), side="right") - 1, 0, len(self.nodes) - 1)
         odo = np.array([n.odom for n in self.nodes])[k]
-        return se2.compose(self.graph.pose_array()[k], se2.between(odo, P))
+        return self._carried(k, se2.between(odo, P))
+
+    def _carried(self, k: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Poses ``off`` (odom-frame offsets from node ``k``) carried into the graph's frame by a
+        correction that goes from node ``k``'s to node ``k + 1``'s as the pose progresses from one
+        node to the next (progress in the node spacing's own units, ``node_distance`` /
+        ``node_angle``). Why not node ``k``'s correction alone: then the correction jumps at every
+        node, and a relation that spans a node boundary sees the jump (with the interpolation every
+        log's relation error went down a little, mit-csail 0.0301 -> 0.0300 m, aces 0.0443 -> 0.0440).
+        Node scans, and scans after the newest node, keep node ``k``'s correction exactly."""
+        prm = self.params
+        G = self.graph.pose_array()
+        nearest = se2.compose(G[k], off)
+        n = len(self.nodes)
+        if n < 2:
+            return nearest
+        O = np.array([nd.odom for nd in self.nodes])
+        k1 = np.minimum(k + 1, n - 1)
+        seg = se2.between(O[k], O[k1])
+        done = np.maximum(np.hypot(off[:, 0], off[:, 1]) / prm.node_distance, np.abs(off[:, 2]) / prm.node_angle)
+        full = np.maximum(np.hypot(seg[:, 0], seg[:, 1]) / prm.node_distance, np.abs(seg[:, 2]) / prm.node_angle)
+        w = np.where((k1 > k) & (full > 0.0), np.clip(done / np.where(full > 0.0, full, 1.0), 0.0, 1.0), 0.0)
+        C = se2.compose(G, se2.inverse(O))  # map->odom at each node
+        Ck = C[k]
+        Cw = se2.compose(Ck, se2.between(Ck, C[k1]) * w[:, None])
+        blended = se2.compose(Cw, se2.compose(O[k], off))
+        return np.where((w > 0.0)[:, None], blended, nearest)
 
     def node_poses(self) -> np.ndarray:
         return self.graph.pose_array()

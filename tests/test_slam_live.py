@@ -125,7 +125,8 @@ def test_handheld_demo_closes_its_loop(tmp_path: Path) -> None:
 
 def test_correct_carries_every_pose_by_its_nodes_correction() -> None:
     """A live save corrects the session's own trajectory (every scan, also those the worker
-    skipped): each pose moves with the newest node not after it."""
+    skipped): each pose moves with the newest node not after it, its correction blended towards the
+    next node's as the pose progresses towards that node (node spacing units)."""
     from algos import se2
     from algos.loops import LoopCloser
     from runtime.pipeline2d import icp_params
@@ -144,8 +145,18 @@ def test_correct_carries_every_pose_by_its_nodes_correction() -> None:
     c.graph.poses[2] = np.array([1.2, 0.5, 0.1])  # as if a solve moved node 2 (stamp 2.0)
     out = c.correct(stamps, odo)
     assert np.allclose(out[:2], odo[:2])
-    moved = se2.compose(c.graph.poses[2], se2.between(np.array([1.2, 0, 0]), odo[2:4]))
-    assert np.allclose(out[2:4], moved)
+    # node 2's own pose (stamp 2.0) moves with node 2 exactly
+    assert np.allclose(out[2], c.graph.poses[2])
+    # stamp 2.5, between node 2 and node 3: node 2's correction (map->odom) blended towards node 3's
+    # (the identity: node 3 did not move) by the progress from node 2 to node 3
+    prm = c.params
+    off = se2.between(np.array([1.2, 0, 0]), odo[3])
+    w = max(np.hypot(off[0], off[1]) / prm.node_distance, abs(off[2]) / prm.node_angle) / (0.6 / prm.node_distance)
+    assert 0.0 < w < 1.0
+    c2 = se2.compose(c.graph.poses[2], se2.inverse(np.array([1.2, 0, 0])))
+    blended = se2.compose(c2 * (1.0 - w), odo[3])  # linear in (x, y, yaw) towards the identity
+    assert np.allclose(out[3], blended, atol=1e-9), (out[3], blended)
+    # after the newest node: its correction alone
     assert np.allclose(out[4], se2.compose(c.graph.poses[3], se2.between(np.array([1.8, 0, 0]), odo[4])))
 
 
