@@ -80,6 +80,13 @@ class FrontEndParams:
     #: held through 30 failed scans after the robot had stopped turning spun the estimate by 360 deg;
     #: a turn lasts seconds, and the recovery search finds what the fading rate leaves out
     coast_turn_decay: float
+    #: corroboration (0 = off): a match explaining fewer than ``min_score`` of its points but at least
+    #: ``corroborated_score`` is accepted all the same when the correlative search's best pose (a
+    #: search over the whole window, independent of the ICP's start) lies within ``corroborate_xy`` /
+    #: ``corroborate_yaw`` of it. See :func:`corroborated`
+    corroborated_score: float
+    corroborate_xy: float
+    corroborate_yaw: float
     #: (with recovery on, the twist of the constant-velocity model after such a run is the mean
     #: motion since the last accepted match: see ``LaserOdometry.update``)
 
@@ -142,6 +149,26 @@ def prefer_correlative(
     return corr.score > plain.score + need
 
 
+def corroborated(res: IcpResult, search_pose: Optional[np.ndarray], prm: FrontEndParams) -> bool:
+    """Is the low-scoring match ``res`` corroborated by the correlative search's best pose?
+
+    Why (fr-clinic, laser only: 180 beams a degree apart, 0.7 s between scans, a hospital's people
+    and doors): a match explains few of its points wherever the scan looks into what the local map
+    has not seen (a turn into a corridor), and the ``min_score`` test rejects it although its pose is
+    right: against the ``carmen-slam.toml`` trajectory (0.14 m), of the rejected matches before the
+    fifth of a run, those the ICP refined from the search's best to within 0.1 m / 2 deg of that
+    pose were right (within 0.05 m / 1 deg) 130 times in 224 and off by more than 0.15 m / 2 deg 16
+    times, while the coasting it replaced missed the turn of every one (15-30 deg per run; after five
+    failures a keyframe is laid at the coasted pose and the map itself turns). Two estimates that
+    start from different places (a discrete search over the window, a local descent) and land on
+    the same pose are the evidence a score alone cannot give; a wrong basin found by both stays
+    possible, which is why the score still has a floor."""
+    if prm.corroborated_score <= 0.0 or search_pose is None or not res.ok or res.score < prm.corroborated_score:
+        return False
+    d = se2.between(search_pose, res.pose)
+    return math.hypot(d[0], d[1]) <= prm.corroborate_xy and abs(d[2]) <= prm.corroborate_yaw
+
+
 def after_gap(dt: float, prm: FrontEndParams) -> bool:
     """Does a scan interval of ``dt`` s count as a gap (the wide search from the previous pose)?"""
     return prm.gap > 0.0 and dt > prm.gap
@@ -201,4 +228,4 @@ class CorrelativeSearch:
         return correlative.match(map_points, pts, guess, s, grid=self._grid)
 
 
-__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "doubtful", "prefer_correlative", "recovering", "search_window"]
+__all__ = ["CorrelativeSearch", "FrontEndParams", "after_gap", "corroborated", "doubtful", "prefer_correlative", "recovering", "search_window"]

@@ -39,7 +39,9 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from algos import se2
-from algos.frontend import CorrelativeSearch, after_gap, doubtful, prefer_correlative, recovering, search_window
+from algos.frontend import (
+    CorrelativeSearch, after_gap, corroborated, doubtful, prefer_correlative, recovering, search_window,
+)
 from algos.icp import IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -110,6 +112,7 @@ class LaserOdometry:
         self.score_matcher = Matcher(replace(self.params.icp, max_iterations=1, degeneracy_threshold=0.0))
         self.searcher = CorrelativeSearch(self.params.frontend)
         self._map_version = 0  # bumped when self.reference changes (the search's grid follows it)
+        self._search_pose: Optional[np.ndarray] = None  # the correlative search's best for this scan
         self._odom_anchor: Optional[Tuple[np.ndarray, np.ndarray]] = None  # (odometry pose, estimate)
         self.scans = 0
         self.counters: Dict[str, int] = {"scans": 0, "matched": 0, "failed": 0, "keyframes": 0, "degenerate": 0}
@@ -255,6 +258,7 @@ class LaserOdometry:
         c = self.searcher.search(ref.points, self._map_version, q, self.pose if gap else guess, window)
         if c.score < fe.min_search_score:
             return res, prior, runs
+        self._search_pose = np.asarray(c.pose, dtype=np.float64)
         self.counters["frontend_searches"] += 1
         r = self.matcher.match(ref, q, c.pose)
         runs += 1
@@ -265,8 +269,12 @@ class LaserOdometry:
         return res, prior, runs
 
     def _accept(self, res: IcpResult) -> IcpResult:
-        """A match that explains too few of its points is not trusted (the prior is kept)."""
+        """A match that explains too few of its points is not trusted (the prior is kept), unless the
+        front end's correlative search corroborates it (:func:`algos.frontend.corroborated`)."""
         if res.ok and res.score < self.params.min_score:
+            if self.params.frontend.enabled and corroborated(res, self._search_pose, self.params.frontend):
+                self.counters["frontend_corroborated"] = self.counters.get("frontend_corroborated", 0) + 1
+                return res
             res.ok = False
             res.reason = "low_score"
         return res
@@ -302,6 +310,7 @@ class LaserOdometry:
             if stride > 1:
                 q = q[::stride]
             res, prior, runs = self._match(q, guesses)
+            self._search_pose = None
             if prm.frontend.enabled:
                 res, prior, runs = self._front_end(q, res, prior, runs, guess, stamp)
             res = self._accept(res)

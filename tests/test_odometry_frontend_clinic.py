@@ -22,8 +22,11 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
+from algos.frontend import corroborated
+from algos.icp import IcpResult
 from algos.metrics import relation_metric, relations_within
 from algos.odometry import LaserOdometry
 from runtime import config as config_mod
@@ -83,3 +86,57 @@ def test_a_coasted_turn_fades_instead_of_spinning_the_estimate() -> None:
     held, faded = _spin(1.0), _spin(0.5)
     assert abs(held - 0.3) > 0.8, held  # 30 scans x 0.03 rad: the spin
     assert abs(faded - 0.3) < 0.08, faded  # a geometric series: two scans of turn at most
+
+
+CLINIC_CORROBORATED = (1620, 1680)
+
+
+def _clinic_slice_errors(log: Path, shared_data: Path, corroborated_score: float) -> tuple:
+    """(mean m, mean deg, rejected matches) of ``carmen-laser-clinic.toml`` on the slice ``log``,
+    with ``frontend_corroborated_score`` set to the given value."""
+    cfg = config_mod.load(REPO / "config" / "carmen-laser-clinic.toml")
+    cfg = msgspec.structs.replace(
+        cfg, odometry=msgspec.structs.replace(cfg.odometry, frontend_corroborated_score=corroborated_score))
+    pipe = Pipeline2D(cfg.odometry, cfg.deskew)
+    stamps, poses = [], []
+    for item in CarmenFormat().open(log, cfg):
+        pe = pipe.process(item.scan, item.odom_pose)
+        assert pe is not None
+        stamps.append(item.scan.stamp)
+        poses.append(pe.pose)
+    st, P = np.array(stamps), np.array(poses)
+    rel = relations_within(load_relations(str(shared_data / "carmen" / "fr-clinic.relations")), st[0], st[-1])
+    m = relation_metric(st, P, rel)
+    assert m["matched"] == len(rel) == 21
+    return m["trans_abs_m"]["mean"], m["rot_abs_deg"]["mean"], pipe.odometry.counters["failed"]
+
+
+def test_laser_only_clinic_corroborated_low_scores_keep_the_turn(shared_data: Path, tmp_path: Path) -> None:
+    """ROBOTLASER1 records [1620, 1680) of fr-clinic (log time 1150-1190 s): a corridor with a 20 deg
+    turn (records 1649-1652) where the laser's 180 beams explain 20-29 % of their points at the right
+    pose. ``min_score`` (0.3) rejected 14 of those matches, the pose coasted and missed the turn, and
+    after five a keyframe was laid at the coasted pose: 0.128 m / 4.86 deg on the slice's 21
+    relations, when written, without corroboration. With ``frontend_corroborated_score`` (on in the
+    profile), a low-scoring match that lands where the correlative search's best lies is kept:
+    0.072 m / 0.47 deg, nothing rejected."""
+    log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-corr.clf",
+                       *CLINIC_CORROBORATED, kind="ROBOTLASER1")
+    assert config_mod.load(REPO / "config" / "carmen-laser-clinic.toml").odometry.frontend_corroborated_score > 0
+    off_m, off_deg, off_failed = _clinic_slice_errors(log, shared_data, 0.0)
+    on_m, on_deg, on_failed = _clinic_slice_errors(log, shared_data, 0.15)
+    assert off_deg > 3.0 and off_failed >= 10, (off_m, off_deg, off_failed)  # the failure it fixes
+    assert on_deg < 1.5 and on_m < 0.1, (on_m, on_deg)
+    assert on_failed < off_failed
+
+
+def test_corroborated_needs_the_search_pose_near_and_a_score_floor() -> None:
+    fe = replace(pp.odometry().frontend, enabled=True, corroborated_score=0.15,
+                 corroborate_xy=0.1, corroborate_yaw=np.radians(2.0))
+    res = IcpResult(pose=np.array([1.0, 2.0, 0.5]), ok=True, iterations=5, correspondences=50, inliers=40,
+                    rms=0.02, covariance=np.eye(3), information=np.eye(3), score=0.2)
+    assert corroborated(res, np.array([1.05, 2.05, 0.51]), fe)
+    assert not corroborated(res, None, fe)  # no search ran
+    assert not corroborated(res, np.array([1.2, 2.0, 0.5]), fe)  # the search found another place
+    assert not corroborated(res, np.array([1.0, 2.0, 0.6]), fe)  # ... or another heading
+    assert not corroborated(replace(res, score=0.1), np.array([1.0, 2.0, 0.5]), fe)  # below the floor
+    assert not corroborated(res, np.array([1.0, 2.0, 0.5]), replace(fe, corroborated_score=0.0))  # off

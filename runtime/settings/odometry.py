@@ -285,6 +285,18 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
             "multiplied by this per scan (1 = held: a turn held through a long run of failures spins the "
             "estimate)", ge=0, le=1),
     ] = 1.0
+    frontend_corroborated_score: Annotated[
+        float,
+        doc("a match explaining fewer than min_score of its points but at least this is accepted when the "
+            "correlative search's best pose lies within frontend_corroborate_xy / _yaw of it (0 = off)",
+            ge=0, le=1),
+    ] = 0.0
+    frontend_corroborate_xy: Annotated[
+        float, doc("... within this distance ...", "m", ge=0)
+    ] = 0.1
+    frontend_corroborate_yaw: Annotated[
+        float, doc("... and this turn", "rad", ge=0, le=math.pi)
+    ] = math.radians(2.0)
     frontend_recover_window_xy: Annotated[
         float,
         doc("after a rejected match (the pose coasted on the prior) the next match is always searched in "
