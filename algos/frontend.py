@@ -70,6 +70,11 @@ class FrontEndParams:
     gap: float
     gap_window_xy: float
     gap_window_yaw: float
+    #: after such a gap the constant-velocity guess itself is "no motion" too (the pose a rejected
+    #: match keeps; the live odometry task zeroes the twist after ``max_scan_gap`` for the same
+    #: reason, which ``scout replay`` does not). Why (fr-clinic, laser only, record 5946): after a 13 s
+    #: pause of the log the match was rejected and the pose jumped 6 m along the held velocity
+    gap_still: bool
     #: recovery (0 = off): after a scan whose match was rejected (its pose is the prior's, coasted
     #: on the constant-velocity model), the next match is always doubted and searched in this wider
     #: window around its guess (the yaw window per rejected scan of the run; see :func:`search_window`)

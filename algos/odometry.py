@@ -153,7 +153,9 @@ class LaserOdometry:
             moved = not np.array_equal(o, o_anchor)
             g = se2.compose(e_anchor, se2.between(o_anchor, o)) if moved else self.pose.copy()
             out.append((g, "odometry"))
-        cv = se2.exp(self.twist * dt) if dt > 0 else np.zeros(3)
+        fe = self.params.frontend
+        still = fe.enabled and fe.gap_still and after_gap(dt, fe)  # see FrontEndParams.gap_still
+        cv = se2.exp(self.twist * dt) if dt > 0 and not still else np.zeros(3)
         if prior_rotation is not None:
             cv = np.array([cv[0], cv[1], float(prior_rotation)])
             out.append((se2.compose(self.pose, cv), "imu"))

@@ -140,3 +140,44 @@ def test_corroborated_needs_the_search_pose_near_and_a_score_floor() -> None:
     assert not corroborated(res, np.array([1.0, 2.0, 0.6]), fe)  # ... or another heading
     assert not corroborated(replace(res, score=0.1), np.array([1.0, 2.0, 0.5]), fe)  # below the floor
     assert not corroborated(res, np.array([1.0, 2.0, 0.5]), replace(fe, corroborated_score=0.0))  # off
+
+
+CLINIC_PAUSE = (5935, 5960)
+
+
+def _pause_slice(log: Path, gap_still: bool) -> tuple:
+    """(jump at the log's 13 s pause in m, matched there, poses, stamps) with ``carmen-laser-clinic.toml``."""
+    cfg = config_mod.load(REPO / "config" / "carmen-laser-clinic.toml")
+    cfg = msgspec.structs.replace(cfg, odometry=msgspec.structs.replace(cfg.odometry, frontend_gap_still=gap_still))
+    pipe = Pipeline2D(cfg.odometry, cfg.deskew)
+    stamps, poses, matched = [], [], []
+    for item in CarmenFormat().open(log, cfg):
+        pe = pipe.process(item.scan, item.odom_pose)
+        assert pe is not None
+        stamps.append(item.scan.stamp)
+        poses.append(pe.pose)
+        matched.append(pe.matched)
+    st, P = np.array(stamps), np.array(poses)
+    g = int(np.argmax(np.diff(st))) + 1
+    assert st[g] - st[g - 1] > 13.0
+    return float(np.hypot(*(P[g, :2] - P[g - 1, :2]))), matched[g], P, st
+
+
+def test_laser_only_clinic_rejected_match_after_a_pause_stays_put(shared_data: Path, tmp_path: Path) -> None:
+    """ROBOTLASER1 records [5935, 5960) of fr-clinic: the log pauses for 13.2 s at record 5946 (the
+    robot stood: it moved 0.2 m in the carmen-slam.toml trajectory) and the first match after it is
+    rejected. Without ``frontend_gap_still`` its pose was the constant-velocity guess extrapolated
+    over the 13 s: a 4.4 m jump, 2.60 m on the slice's 5 relations when written; with it (on in the
+    profile) the pose stays (0.14 m). ``scout replay`` feeds the pipeline directly, without the live
+    odometry task's twist reset after ``max_scan_gap``."""
+    log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-pause.clf",
+                       *CLINIC_PAUSE, kind="ROBOTLASER1")
+    assert config_mod.load(REPO / "config" / "carmen-laser-clinic.toml").odometry.frontend_gap_still
+    jump_off, matched_off, _, _ = _pause_slice(log, False)
+    jump_on, matched_on, P, st = _pause_slice(log, True)
+    assert not matched_off and jump_off > 3.0, jump_off  # the failure it fixes
+    assert not matched_on and jump_on < 0.3, jump_on
+    rel = relations_within(load_relations(str(shared_data / "carmen" / "fr-clinic.relations")), st[0], st[-1])
+    m = relation_metric(st, P, rel)
+    assert m["matched"] == len(rel) == 5
+    assert m["trans_abs_m"]["mean"] < 0.3, m["trans_abs_m"]

@@ -279,6 +279,11 @@ class OdometrySettings(Section, frozen=True, kw_only=True):
     frontend_gap_window_yaw: Annotated[
         float, doc("correlative search after a gap: +- this turn", "rad", gt=0, le=math.pi)
     ] = math.pi
+    frontend_gap_still: Annotated[
+        bool,
+        doc("after such a gap the constant-velocity guess (the pose a rejected match keeps) is no motion, as "
+            "the live odometry task's twist reset after max_scan_gap"),
+    ] = False
     frontend_coast_turn_decay: Annotated[
         float,
         doc("while matches are rejected (the pose coasts on the constant-velocity model) its turn rate is "
