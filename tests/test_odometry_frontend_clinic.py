@@ -43,18 +43,27 @@ BOUND_M = 0.5
 BOUND_DEG = 6.5
 
 
-def test_laser_only_clinic_turn_slice_recovers(shared_data: Path, tmp_path: Path) -> None:
-    log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-turn.clf",
-                       *CLINIC_TURN, kind="ROBOTLASER1")
+def _replay_clinic(log: Path, **odometry: object) -> tuple:
+    """(stamps, poses, matched flags, pipeline) of ``carmen-laser-clinic.toml`` (its ``[odometry]``
+    keys overridden by ``odometry``) over the CARMEN slice ``log``."""
     cfg = config_mod.load(REPO / "config" / "carmen-laser-clinic.toml")
+    if odometry:
+        cfg = msgspec.structs.replace(cfg, odometry=msgspec.structs.replace(cfg.odometry, **odometry))
     pipe = Pipeline2D(cfg.odometry, cfg.deskew)
-    stamps, poses = [], []
+    stamps, poses, matched = [], [], []
     for item in CarmenFormat().open(log, cfg):
         pe = pipe.process(item.scan, item.odom_pose)
         assert pe is not None
         stamps.append(item.scan.stamp)
         poses.append(pe.pose)
-    st, P = np.array(stamps), np.array(poses)
+        matched.append(pe.matched)
+    return np.array(stamps), np.array(poses), matched, pipe
+
+
+def test_laser_only_clinic_turn_slice_recovers(shared_data: Path, tmp_path: Path) -> None:
+    log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-turn.clf",
+                       *CLINIC_TURN, kind="ROBOTLASER1")
+    st, P, _, pipe = _replay_clinic(log)
     assert st.shape[0] == CLINIC_TURN[1] - CLINIC_TURN[0]
     rel = relations_within(load_relations(str(shared_data / "carmen" / "fr-clinic.relations")), st[0], st[-1])
     m = relation_metric(st, P, rel)
@@ -94,17 +103,7 @@ CLINIC_CORROBORATED = (1620, 1680)
 def _clinic_slice_errors(log: Path, shared_data: Path, corroborated_score: float) -> tuple:
     """(mean m, mean deg, rejected matches) of ``carmen-laser-clinic.toml`` on the slice ``log``,
     with ``frontend_corroborated_score`` set to the given value."""
-    cfg = config_mod.load(REPO / "config" / "carmen-laser-clinic.toml")
-    cfg = msgspec.structs.replace(
-        cfg, odometry=msgspec.structs.replace(cfg.odometry, frontend_corroborated_score=corroborated_score))
-    pipe = Pipeline2D(cfg.odometry, cfg.deskew)
-    stamps, poses = [], []
-    for item in CarmenFormat().open(log, cfg):
-        pe = pipe.process(item.scan, item.odom_pose)
-        assert pe is not None
-        stamps.append(item.scan.stamp)
-        poses.append(pe.pose)
-    st, P = np.array(stamps), np.array(poses)
+    st, P, _, pipe = _replay_clinic(log, frontend_corroborated_score=corroborated_score)
     rel = relations_within(load_relations(str(shared_data / "carmen" / "fr-clinic.relations")), st[0], st[-1])
     m = relation_metric(st, P, rel)
     assert m["matched"] == len(rel) == 21
@@ -147,17 +146,7 @@ CLINIC_PAUSE = (5935, 5960)
 
 def _pause_slice(log: Path, gap_still: bool) -> tuple:
     """(jump at the log's 13 s pause in m, matched there, poses, stamps) with ``carmen-laser-clinic.toml``."""
-    cfg = config_mod.load(REPO / "config" / "carmen-laser-clinic.toml")
-    cfg = msgspec.structs.replace(cfg, odometry=msgspec.structs.replace(cfg.odometry, frontend_gap_still=gap_still))
-    pipe = Pipeline2D(cfg.odometry, cfg.deskew)
-    stamps, poses, matched = [], [], []
-    for item in CarmenFormat().open(log, cfg):
-        pe = pipe.process(item.scan, item.odom_pose)
-        assert pe is not None
-        stamps.append(item.scan.stamp)
-        poses.append(pe.pose)
-        matched.append(pe.matched)
-    st, P = np.array(stamps), np.array(poses)
+    st, P, matched, _ = _replay_clinic(log, frontend_gap_still=gap_still)
     g = int(np.argmax(np.diff(st))) + 1
     assert st[g] - st[g - 1] > 13.0
     return float(np.hypot(*(P[g, :2] - P[g - 1, :2]))), matched[g], P, st
