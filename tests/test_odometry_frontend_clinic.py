@@ -9,7 +9,7 @@ search's best, refined by ICP, explained 31 % of the scan at a pose 0.47 m and 8
 constant-velocity guess (the robot went straight on) and won over the plain match (15 %). It was
 kept, the next guesses carried the jump on as a velocity (8 deg and 0.7 m a scan), every match
 failed, and after five a keyframe was laid at the coasted pose: the 21 relations inside the slice
-were 0.82 m / 10.8 deg (mean). With ``config/carmen-laser-clinic.toml``: such a jump must explain
+were 0.82 m / 10.8 deg (mean). With ``config/carmen-laser-slam.toml``: such a jump must explain
 40 % of the scan (``frontend_jump_score``), so the scan coasts; the first scan that overlaps the
 map again is searched wide enough (``frontend_recover_window_*``) to find the 20 deg turn the
 coasting missed: 0.38 m / 5.0 deg (the turn's own scans keep their coasted poses: 20 deg in the
@@ -44,9 +44,9 @@ BOUND_DEG = 6.5
 
 
 def _replay_clinic(log: Path, **odometry: object) -> tuple:
-    """(stamps, poses, matched flags, pipeline) of ``carmen-laser-clinic.toml`` (its ``[odometry]``
+    """(stamps, poses, matched flags, pipeline) of ``carmen-laser-slam.toml`` (its ``[odometry]``
     keys overridden by ``odometry``) over the CARMEN slice ``log``."""
-    cfg = config_mod.load(REPO / "config" / "carmen-laser-clinic.toml")
+    cfg = config_mod.load(REPO / "config" / "carmen-laser-slam.toml")
     if odometry:
         cfg = msgspec.structs.replace(cfg, odometry=msgspec.structs.replace(cfg.odometry, **odometry))
     pipe = Pipeline2D(cfg.odometry, cfg.deskew)
@@ -101,7 +101,7 @@ CLINIC_CORROBORATED = (1620, 1680)
 
 
 def _clinic_slice_errors(log: Path, shared_data: Path, corroborated_score: float) -> tuple:
-    """(mean m, mean deg, rejected matches) of ``carmen-laser-clinic.toml`` on the slice ``log``,
+    """(mean m, mean deg, rejected matches) of ``carmen-laser-slam.toml`` on the slice ``log``,
     with ``frontend_corroborated_score`` set to the given value."""
     st, P, _, pipe = _replay_clinic(log, frontend_corroborated_score=corroborated_score)
     rel = relations_within(load_relations(str(shared_data / "carmen" / "fr-clinic.relations")), st[0], st[-1])
@@ -120,7 +120,7 @@ def test_laser_only_clinic_corroborated_low_scores_keep_the_turn(shared_data: Pa
     0.072 m / 0.47 deg, nothing rejected."""
     log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-corr.clf",
                        *CLINIC_CORROBORATED, kind="ROBOTLASER1")
-    assert config_mod.load(REPO / "config" / "carmen-laser-clinic.toml").odometry.frontend_corroborated_score > 0
+    assert config_mod.load(REPO / "config" / "carmen-laser-slam.toml").odometry.frontend_corroborated_score > 0
     off_m, off_deg, off_failed = _clinic_slice_errors(log, shared_data, 0.0)
     on_m, on_deg, on_failed = _clinic_slice_errors(log, shared_data, 0.15)
     assert off_deg > 3.0 and off_failed >= 10, (off_m, off_deg, off_failed)  # the failure it fixes
@@ -145,7 +145,7 @@ CLINIC_PAUSE = (5935, 5960)
 
 
 def _pause_slice(log: Path, gap_still: bool) -> tuple:
-    """(jump at the log's 13 s pause in m, matched there, poses, stamps) with ``carmen-laser-clinic.toml``."""
+    """(jump at the log's 13 s pause in m, matched there, poses, stamps) with ``carmen-laser-slam.toml``."""
     st, P, matched, _ = _replay_clinic(log, frontend_gap_still=gap_still)
     g = int(np.argmax(np.diff(st))) + 1
     assert st[g] - st[g - 1] > 13.0
@@ -161,7 +161,7 @@ def test_laser_only_clinic_rejected_match_after_a_pause_stays_put(shared_data: P
     odometry task's twist reset after ``max_scan_gap``."""
     log = carmen_slice(shared_data / "carmen" / "fr-clinic_robotlaser.clf.bz2", tmp_path / "clinic-pause.clf",
                        *CLINIC_PAUSE, kind="ROBOTLASER1")
-    assert config_mod.load(REPO / "config" / "carmen-laser-clinic.toml").odometry.frontend_gap_still
+    assert config_mod.load(REPO / "config" / "carmen-laser-slam.toml").odometry.frontend_gap_still
     jump_off, matched_off, _, _ = _pause_slice(log, False)
     jump_on, matched_on, P, st = _pause_slice(log, True)
     assert not matched_off and jump_off > 3.0, jump_off  # the failure it fixes
