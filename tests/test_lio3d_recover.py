@@ -37,7 +37,8 @@ def _lost(t: float) -> bool:
 @lru_cache(maxsize=None)
 def _walk(min_frame_share: float, recover_after: int) -> WalkResult:
     cfg = demo_profile_config()
-    lio = msgspec.structs.replace(cfg.lio, min_frame_share=min_frame_share, recover_after=recover_after)
+    lio = msgspec.structs.replace(cfg.lio, min_frame_share=min_frame_share, recover_after=recover_after,
+                                  min_frame_coverage=cfg.lio.min_frame_coverage if min_frame_share else 0.0)
     return run_walk(cfg, 12.0, lambda i, t: i % 2 == 0 or i < 40, lio=lio, lost=_lost)
 
 

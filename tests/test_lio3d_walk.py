@@ -78,7 +78,8 @@ def test_lost_packets_and_skips_through_a_corner(min_frame_share: float) -> None
     # the 3 partial frames are not registered: ATE 0.014 m (max 0.043 m).
     keep = _keep([14, 3, 15, 1, 5], start=40)
     cfg = demo_profile_config()
-    lio = msgspec.structs.replace(cfg.lio, min_frame_share=min_frame_share)
+    lio = msgspec.structs.replace(cfg.lio, min_frame_share=min_frame_share,  # 0: every frame registered
+                                  min_frame_coverage=cfg.lio.min_frame_coverage if min_frame_share else 0.0)
     r = run_walk(cfg, 16.0, lambda i, t: i in keep, lio=lio, lost=lambda t: t > 4.0 and t % 2.0 < 0.7)
     assert r.runner.pipe is not None
     if min_frame_share:

@@ -158,6 +158,48 @@ def keep_stamps(trajectory_tum: Union[str, Path], ground_truth_world_tum: Union[
     return keep
 
 
+def starved_twin(seed: int = 0, run: float = 0.061, ticks: tuple = (0.07, 0.2),
+                 start: float = 0.0) -> Callable[[float], bool]:
+    """``lost`` for :func:`run_walk`: the point packets a starved twin never sends (issue 17, measured
+    live beside two CPU hogs). Starved, the twin's tick comes every 0.07-0.2 s (seeded), sends at most
+    its burst (128 packets: ``run`` = 61 ms of the stream) and skips the rest of its backlog beyond
+    1 s, so from ``start`` on the stream is a 61 ms run of packets per tick and nothing between: the
+    frames carry 0-61 % of their points (the live runs: a median of 52 %, many below 30 %), and no
+    frame of the stream is full any more."""
+    rng = np.random.default_rng(seed)
+    n = 4096
+    edges = start + np.concatenate([[0.0], np.cumsum(rng.uniform(ticks[0], ticks[1], n))])
+
+    def lost(t: float) -> bool:
+        if t < start:
+            return False
+        k = int(np.searchsorted(edges, t, side="right")) - 1
+        return k >= n or t - edges[k] >= run
+
+    return lost
+
+
+def latest_wins(seed: int = 0, gaps: tuple = (0.1, 0.8), long: tuple = (0.1, 0.8, 2.0),
+                start: float = 1.5) -> Callable[[int, float], bool]:
+    """``keep`` for :func:`run_walk`: the frames a loaded live task takes (latest wins), seeded: after
+    each taken frame the next is the first that ends at least ``gaps`` s later, or with probability
+    ``long[0]`` ``long[1:]`` s later (the live runs beside two CPU hogs: median gap 0.3 s, 90 % below
+    0.75 s, the longest 1.9 s); every frame before ``start`` (the still start)."""
+    rng = np.random.default_rng(seed)
+    state = {"next": start}
+
+    def keep(i: int, t_ref: float) -> bool:
+        if t_ref < start:
+            return True
+        if t_ref + 1e-6 < state["next"]:
+            return False
+        lo, hi = (long[1], long[2]) if rng.uniform() < long[0] else gaps
+        state["next"] = t_ref + float(rng.uniform(lo, hi))
+        return True
+
+    return keep
+
+
 def demo_profile_config(profile: str = "handheld-3d", seed: int = 0, loop_motion: bool = False) -> Any:
     """The demo profile's config as ``scout demo`` builds it (paths unused here)."""
     from runtime.commands.demo import demo_config  # noqa: PLC0415 - the demo command module imports lazily
@@ -166,4 +208,5 @@ def demo_profile_config(profile: str = "handheld-3d", seed: int = 0, loop_motion
     return msgspec.structs.replace(cfg, sim=msgspec.structs.replace(cfg.sim, loop_motion=loop_motion))
 
 
-__all__ = ["WalkResult", "demo_profile_config", "keep_stamps", "run_walk", "scenario", "twin_stream"]
+__all__ = ["WalkResult", "demo_profile_config", "keep_stamps", "latest_wins", "run_walk", "scenario", "starved_twin",
+           "twin_stream"]

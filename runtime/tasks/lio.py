@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, Any, Deque, Dict, List, Optional, Tuple
 import numpy as np
 
 from algos.deskew3d import deskew, gravity_start, imu_motion, motion_rates
+from algos.framecheck import largest_gap, time_coverage
 from algos.odometry3d import Frame3D
 from drivers.formats import atomic
 from drivers.formats.poses3d import rotations_to_quat
@@ -84,6 +85,14 @@ COVER_SLACK = 0.01
 #: (facing the sky, a closer wall cut by ``max_range``) within seconds.
 FULL_WINDOW = 10.0
 
+#: The bins (s) of a frame's time coverage (``[lio] min_frame_coverage``): about four Mid-360 point
+#: packets (0.48 ms each), so a lost run of packets empties bins and a few lost alone do not.
+COVERAGE_BIN = 0.002
+
+#: A gap between consecutive IMU samples longer than this (s; four periods at the Mid-360's 200 Hz) is
+#: a hole (samples lost): the propagations over one are counted (``imu_holes``).
+IMU_HOLE = 0.02
+
 #: A frame does not wait for the IMU when its newest sample is older than this (s) before the frame's
 #: end: the IMU is off or down, and every frame would otherwise wait ``max_imu_wait`` for nothing.
 IMU_QUIET = 1.0
@@ -101,13 +110,14 @@ class LioRunner:
         self.pipe: Optional[Pipeline3D] = None
         self.prev_ref: Optional[float] = None
         self.counters: Dict[str, int] = {"frames": 0, "skipped": 0, "deskew_imu": 0, "deskew_cv": 0,
-                                         "waiting_still": 0, "partial": 0, "heap_trims": 0}
+                                         "waiting_still": 0, "partial": 0, "thin": 0, "imu_holes": 0,
+                                         "heap_trims": 0}
         #: the frame time of the last heap trim (``[lio] heap_trim_interval``)
         self.trimmed_at: Optional[float] = None
         #: glibc's heap after the last trim (:func:`runtime.heap.heap_info`; {} before the first)
         self.heap: Dict[str, float] = {}
-        #: ``(last point time, point count)`` of the frames of the last :data:`FULL_WINDOW` s
-        self.sizes: Deque[Tuple[float, int]] = collections.deque()
+        #: ``(last point time, point count, time span)`` of the frames of the last :data:`FULL_WINDOW` s
+        self.sizes: Deque[Tuple[float, int, float]] = collections.deque()
         self.session: str = ""
         self.last_cpu_ms = 0.0
 
@@ -129,6 +139,10 @@ class LioRunner:
     def process(self, cloud: PointCloud) -> Optional[Frame3D]:
         """Deskew and register one frame (worker thread); None while waiting for the still start, and
         for a partial frame (:meth:`_partial`: not registered)."""
+        offsets = np.asarray(cloud.time_offsets, dtype=np.float64)
+        ts = float(cloud.stamp) + offsets
+        t_ref = float(ts.max()) if ts.size else float(cloud.stamp)
+        partial = self._partial(t_ref, offsets)  # (while waiting too: the still start fills the window)
         if self.pipe is None:
             if not self.lio.use_imu:
                 self.pipe, self.bias = Pipeline3D(self.lio, self.mapping), np.zeros(3)
@@ -137,10 +151,9 @@ class LioRunner:
                 return None
         c0 = time.process_time()
         xyz = np.asarray(cloud.xyz, dtype=np.float64)
-        ts = float(cloud.stamp) + np.asarray(cloud.time_offsets, dtype=np.float64)
-        t_ref = float(ts.max()) if ts.size else float(cloud.stamp)
-        if self._partial(t_ref, xyz.shape[0]):
+        if partial:
             self.counters["partial"] += 1
+            self.counters["thin"] += partial == "thin"
             return None
         odo = self.pipe.run.odometry
         dt_prev = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
@@ -158,6 +171,10 @@ class LioRunner:
             if span is not None:  # the IMU propagates the pose over the gap (rotation and position)
                 motion = imu_motion(span[0], span[1], span[2], self.bias, odo.pose[:3, :3], self.prev_ref,
                                     t_ref)
+                if largest_gap(span[0]) > IMU_HOLE:
+                    # samples lost (none was, live under load: issue 17); the rates are interpolated
+                    # across the hole, so the prediction over it is a guess: counted for status
+                    self.counters["imu_holes"] += 1
         # a continuous stream with latest-wins gaps: the prior is per second (constant velocity without
         # the IMU)
         f = self.pipe.feed(xyz, t_ref, np.asarray(cloud.reflectivity, dtype=np.float64), time_scaled=True,
@@ -181,18 +198,30 @@ class LioRunner:
         self.counters["heap_trims"] += 1
         self.heap = heap.heap_info() or {}
 
-    def _partial(self, t_ref: float, n: int) -> bool:
-        """Whether a frame of ``n`` points is partial: fewer than ``[lio] min_frame_share`` of the
-        fullest frame of the last :data:`FULL_WINDOW` s. Why it waits for the next full frame: a
-        partial frame (packets lost, a frame cut short on a loaded host; some of one packet) matches
-        too little, is rejected, and a run of them held the pose while the carrier walked on, so the
-        first full frame after was predicted metres off and locked onto the wrong place (issue 17).
+    def _partial(self, t_ref: float, offsets: np.ndarray) -> str:
+        """Whether a frame (its point times ``offsets``, s from its first point) is partial, and why
+        (``""``: it is not): ``"few"``, fewer points than ``[lio] min_frame_share`` of the fullest
+        frame of the last :data:`FULL_WINDOW` s, or ``"thin"``, point times covering less than
+        ``min_frame_coverage`` of the frame period (the longest span of those frames: a full frame
+        spans its period; :func:`algos.framecheck.time_coverage`). Why it waits for the next full frame: a partial frame (packets lost, a
+        frame cut short on a loaded host; some of one packet) matches too little, is rejected, and a
+        run of them held the pose while the carrier walked on, so the first full frame after was
+        predicted metres off and locked onto the wrong place (issue 17). The coverage rule is for a
+        stream degraded as a whole (a starved twin sent at most 61 % of every frame for minutes: the
+        fullest frame of 10 s was then partial too, and frames of 15 % passed the share rule).
         Skipped, it leaves a gap that the IMU propagates over, as a frame skipped latest-wins."""
-        self.sizes.append((t_ref, n))
+        n = int(offsets.shape[0])
+        span = float(offsets.max()) if n else 0.0
+        self.sizes.append((t_ref, n, span))
         while self.sizes and self.sizes[0][0] < t_ref - FULL_WINDOW:
             self.sizes.popleft()
-        share = self.lio.min_frame_share
-        return share > 0 and n < share * max(s[1] for s in self.sizes)
+        share, cover = self.lio.min_frame_share, self.lio.min_frame_coverage
+        if share > 0 and n < share * max(s[1] for s in self.sizes):
+            return "few"
+        period = max(s[2] for s in self.sizes)
+        if cover > 0 and time_coverage(offsets, period, COVERAGE_BIN) < cover:
+            return "thin"
+        return ""
 
     def message(self, f: Frame3D, cloud: PointCloud) -> Odometry:
         """The ``odom.lio`` message of frame ``f``: pose in the gravity-aligned start frame

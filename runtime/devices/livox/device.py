@@ -230,7 +230,10 @@ class _Live:
             out["callback_errors"] = s["callback_errors"]
         if self.imu is not None:
             out["foreign"] += self.imu.foreign
-            out["imu_kernel_drops"] = self.imu.link.stats()["kernel_drops"]
+            s = self.imu.link.stats()
+            # (issue 17: a starved loop reads the IMU socket late too; what its buffer held, and lost)
+            out["imu_kernel_drops"] = s["kernel_drops"]
+            out["imu_rcvbuf_granted"] = s["rcvbuf_granted"]
         if self.channel is not None:
             for k, v in self.channel.client.counters().items():
                 out[f"control_{k}"] = v
