@@ -59,11 +59,13 @@ def test_the_starved_twins_stream_keeps_the_map() -> None:
     """90 s of the looped walk as the loaded live runs saw it: frames skipped latest-wins (gaps of 0.1 to
     2 s) and every frame from 1.5 s on a run of 61 ms packet bursts (0-61 % of its points). Measured:
     before the fix ATE 0.49 m, 2.8 m at most (8 frames rejected; the map lost at the end of a lap); with
-    it 0.026 m, 0.12 m at most (27 partial, 16 of them by the coverage rule, 1 rejected)."""
+    it 0.026 m, 0.077 m at most (35 partial, 24 of them by the coverage rule, none rejected). Seeds 3,
+    6, 9, 12 by min_frame_coverage: off 0.49, 0.022, 7.9 (lost), 0.034 m; 0.3: 0.026-0.035 m (max
+    0.26); 0.4 (the default): 0.022-0.026 m (max 0.10); 0.5: 0.024-0.032 m, a quarter fewer frames."""
     cfg = demo_profile_config(loop_motion=True)
     r = run_walk(cfg, 90.0, keep=latest_wins(3), lost=starved_twin(3, start=1.5))
-    assert r.score["ate_rmse_m"] <= 0.06 and r.score["ate_max_m"] <= 0.3, r.score
-    assert r.runner.counters["thin"] >= 5
+    assert r.score["ate_rmse_m"] <= 0.05 and r.score["ate_max_m"] <= 0.2, r.score
+    assert r.runner.counters["thin"] >= 10
 
 
 @pytest.mark.slow

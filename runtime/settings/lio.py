@@ -91,7 +91,7 @@ class LioSettings(Section, frozen=True, kw_only=True):
     min_frame_coverage: Annotated[
         float, doc("live: a frame whose point times cover less than this share of the frame period (point packets "
                    "lost in runs: a starved sender, a socket overrun; unlike min_frame_share it holds when no frame "
-                   "of the stream is full) is not registered (counted: partial, thin); 0 = off", ge=0, le=1)] = 0.3
+                   "of the stream is full) is not registered (counted: partial, thin); 0 = off", ge=0, le=1)] = 0.4
     recover_after: Annotated[
         int, doc("live: after this many rejected frames in a row the odometry is lost and each frame first "
                  "searches the map around the held pose for a start (counted: recover_tries, recovered); "
