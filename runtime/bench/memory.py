@@ -202,8 +202,8 @@ async def measure_profile(tmp: Path, profile: str, seconds: float, interval: flo
 LIO_SAMPLE_S = 30.0
 
 #: The ``lio`` status fields kept per sample.
-LIO_FIELDS = ("frames", "skipped", "partial", "thin", "imu_holes", "rejected", "recovered", "map_resets", "map_points", "cloud_points",
-              "heap_in_use_mb", "heap_free_mb", "heap_trims")
+LIO_FIELDS = ("frames", "skipped", "partial", "thin", "imu_holes", "rejected", "recovered", "map_resets", "map_points",
+              "cloud_points", "heap_in_use_mb", "heap_free_mb", "heap_trims")
 
 
 async def _lio_row(sock: str, t: float, rss_mb: float) -> Dict[str, Any]:

@@ -7,7 +7,8 @@ world, scan pattern, noise and seed as the demo profile) makes the byte-exact po
 time order, the real :class:`drivers.livox.LivoxDecoder` (configured as the live device) decodes them,
 and :class:`runtime.tasks.lio.LioRunner` (what the task runs on its worker) deskews and registers the
 clouds. ``keep`` chooses which clouds are registered, so the skip pattern of a loaded live run (the
-stamps of its ``trajectory.tum``) or a synthetic one can be replayed exactly.
+stamps of its ``trajectory.tum``) or a synthetic one (:func:`latest_wins`) can be replayed exactly, and
+``lost`` which point packets never arrive (:func:`starved_twin`: a starved twin's bursts).
 
 The score is the demo's: planar ATE (SE(2) alignment of :func:`algos.metrics.ate`) of the registered
 poses against the scenario's ground truth at the frames' stamps, with the truth anchored at the first
@@ -20,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Callable, Dict, Iterator, List, Optional, Union
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple, Union
 
 import msgspec
 import numpy as np
@@ -158,14 +159,14 @@ def keep_stamps(trajectory_tum: Union[str, Path], ground_truth_world_tum: Union[
     return keep
 
 
-def starved_twin(seed: int = 0, run: float = 0.061, ticks: tuple = (0.07, 0.2),
+def starved_twin(seed: int = 0, run: float = 0.061, ticks: Tuple[float, float] = (0.07, 0.2),
                  start: float = 0.0) -> Callable[[float], bool]:
     """``lost`` for :func:`run_walk`: the point packets a starved twin never sends (issue 17, measured
     live beside two CPU hogs). Starved, the twin's tick comes every 0.07-0.2 s (seeded), sends at most
     its burst (128 packets: ``run`` = 61 ms of the stream) and skips the rest of its backlog beyond
     1 s, so from ``start`` on the stream is a 61 ms run of packets per tick and nothing between: the
-    frames carry 0-61 % of their points (the live runs: a median of 52 %, many below 30 %), and no
-    frame of the stream is full any more."""
+    frames carry 0-61 % of their points (the live runs: a median of 48-57 %, one in ten below 15 %),
+    and no frame of the stream is full any more. (4,096 ticks, about 9 min; every packet after is lost.)"""
     rng = np.random.default_rng(seed)
     n = 4096
     edges = start + np.concatenate([[0.0], np.cumsum(rng.uniform(ticks[0], ticks[1], n))])
@@ -179,7 +180,8 @@ def starved_twin(seed: int = 0, run: float = 0.061, ticks: tuple = (0.07, 0.2),
     return lost
 
 
-def latest_wins(seed: int = 0, gaps: tuple = (0.1, 0.8), long: tuple = (0.1, 0.8, 2.0),
+def latest_wins(seed: int = 0, gaps: Tuple[float, float] = (0.1, 0.8),
+                long: Tuple[float, float, float] = (0.1, 0.8, 2.0),
                 start: float = 1.5) -> Callable[[int, float], bool]:
     """``keep`` for :func:`run_walk`: the frames a loaded live task takes (latest wins), seeded: after
     each taken frame the next is the first that ends at least ``gaps`` s later, or with probability

@@ -203,13 +203,14 @@ class LioRunner:
         (``""``: it is not): ``"few"``, fewer points than ``[lio] min_frame_share`` of the fullest
         frame of the last :data:`FULL_WINDOW` s, or ``"thin"``, point times covering less than
         ``min_frame_coverage`` of the frame period (the longest span of those frames: a full frame
-        spans its period; :func:`algos.framecheck.time_coverage`). Why it waits for the next full frame: a partial frame (packets lost, a
-        frame cut short on a loaded host; some of one packet) matches too little, is rejected, and a
-        run of them held the pose while the carrier walked on, so the first full frame after was
-        predicted metres off and locked onto the wrong place (issue 17). The coverage rule is for a
-        stream degraded as a whole (a starved twin sent at most 61 % of every frame for minutes: the
-        fullest frame of 10 s was then partial too, and frames of 15 % passed the share rule).
-        Skipped, it leaves a gap that the IMU propagates over, as a frame skipped latest-wins."""
+        spans its period; :func:`algos.framecheck.time_coverage`). Why it waits for the next full
+        frame: a partial frame (packets lost, a frame cut short on a loaded host; some of one packet)
+        matches too little, is rejected, and a run of them held the pose while the carrier walked on,
+        so the first full frame after was predicted metres off and locked onto the wrong place (issue
+        17). The coverage rule is for a stream degraded as a whole (a starved twin sent at most 61 % of
+        every frame for minutes: the fullest frame of 10 s was then partial too, and frames of 15 %
+        passed the share rule). Skipped, it leaves a gap that the IMU propagates over, as a frame
+        skipped latest-wins."""
         n = int(offsets.shape[0])
         span = float(offsets.max()) if n else 0.0
         self.sizes.append((t_ref, n, span))
