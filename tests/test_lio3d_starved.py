@@ -24,7 +24,8 @@ from algos.framecheck import largest_gap, time_coverage
 from runtime.settings.lio import LioSettings
 from runtime.settings.mapping import MappingSettings
 from runtime.sim.lio_walk import demo_profile_config, latest_wins, run_walk, starved_twin
-from runtime.tasks.lio import LioRunner
+from runtime.messages import PointCloud
+from runtime.tasks.lio import LioRunner, LioTask
 
 
 def test_time_coverage_sees_runs_of_lost_packets_not_a_thin_scene() -> None:
@@ -52,6 +53,24 @@ def test_a_thin_frame_is_partial_when_no_frame_of_the_stream_is_full() -> None:
     for k in range(20):
         runner._partial(0.1 * k, burst + (0.039 if k % 2 else 0.0))
     assert not runner._partial(2.0, thin)  # the rule alone before: the 61 % frames were the fullest
+
+
+def test_the_status_says_how_old_the_frames_were_when_received() -> None:
+    """Starved, the loop read the point socket's backlog seconds late (11 s in a loaded demo) while the
+    IMU came at once: the stamps stay right, but the data is old, and the status says by how much."""
+    task = LioTask(LioSettings(), MappingSettings())
+    try:
+        def cloud(stamp: float, recv: float) -> PointCloud:
+            return PointCloud(stamp=stamp, recv=recv, device="mid360", xyz=np.zeros((2, 3), np.float32),
+                              reflectivity=np.zeros(2, np.uint8), tag=np.zeros(2, np.uint8),
+                              time_offsets=np.array([0.0, 0.1], np.float32))
+        task.note_age(cloud(10.0, 12.6))
+        task.note_age(cloud(10.1, 10.25))
+        st = task.status()
+        assert st["frame_age_s_last"] == pytest.approx(0.05, abs=1e-3)
+        assert st["frame_age_s_max"] == pytest.approx(2.5, abs=1e-3)
+    finally:
+        task.pool.shutdown(wait=False)
 
 
 @pytest.mark.slow

@@ -203,7 +203,7 @@ LIO_SAMPLE_S = 30.0
 
 #: The ``lio`` status fields kept per sample.
 LIO_FIELDS = ("frames", "skipped", "partial", "thin", "imu_holes", "rejected", "recovered", "map_resets", "map_points",
-              "cloud_points", "heap_in_use_mb", "heap_free_mb", "heap_trims")
+              "cloud_points", "frame_age_s_max", "heap_in_use_mb", "heap_free_mb", "heap_trims")
 
 
 async def _lio_row(sock: str, t: float, rss_mb: float) -> Dict[str, Any]:

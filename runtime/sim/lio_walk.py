@@ -35,7 +35,7 @@ from runtime.emulators.livox.geometry import IMU_PERIOD_NS, PACKET_PERIOD_NS
 from runtime.emulators.livox.packets import PacketSource
 from runtime.messages import ImuSample, PointCloud
 from runtime.sim.scenario import Scenario, build_scenario
-from runtime.tasks.lio import LioRunner
+from runtime.tasks.lio import LioRunner, frame_end
 
 #: Receive time after the packet's last point (loopback): the decoder's clock mapping needs recv >= stamp.
 LATENCY = 3e-4
@@ -113,7 +113,7 @@ def run_walk(cfg: Any, duration: float, keep: Optional[Callable[[int, float], bo
             runner.add_imu(m)
             continue
         clouds += 1
-        t_ref = float(m.stamp) + float(np.max(m.time_offsets)) if len(m.time_offsets) else float(m.stamp)
+        t_ref = frame_end(m)
         if keep is not None and not keep(clouds - 1, t_ref):
             continue
         f = runner.process(m)

@@ -98,6 +98,11 @@ IMU_HOLE = 0.02
 IMU_QUIET = 1.0
 
 
+def frame_end(cloud: PointCloud) -> float:
+    """The time of a frame's last point (its stamp when it has none)."""
+    return float(cloud.stamp) + (float(np.max(cloud.time_offsets)) if len(cloud.time_offsets) else 0.0)
+
+
 class LioRunner:
     """The task's state and its per-frame work (no asyncio here: it runs on the worker thread or in
     the worker process)."""
@@ -333,7 +338,7 @@ class ImuHold:
     def needed_until(self, cloud: PointCloud) -> Optional[float]:
         """The stamp a sample must reach to cover ``cloud`` (its last point's time), or None when
         the IMU has been quiet for :data:`IMU_QUIET` before the frame was received."""
-        end = float(cloud.stamp) + (float(np.max(cloud.time_offsets)) if len(cloud.time_offsets) else 0.0)
+        end = frame_end(cloud)
         newest = next((float(m.stamp) for m in reversed(self.held) if m.recv <= cloud.recv), None)
         if newest is None and self.last_given is not None and self.last_given[0] <= cloud.recv:
             newest = self.last_given[1]
@@ -376,6 +381,10 @@ class LioTask:
         #: those whose wait ran out (deskewed with the last motion, unless the samples in hand reach
         #: within COVER_SLACK of the frame's end)
         self.counters: Dict[str, int] = {"skipped": 0, "imu_waits": 0, "imu_timeouts": 0}
+        #: how late the frames taken were received after their last point was measured (s, the newest
+        #: and the largest): a starved loop read the point socket's backlog up to 11 s late beside two
+        #: CPU hogs while the IMU's came at once (issue 17); the stamps stay right, the data is old
+        self.age: Dict[str, float] = {"frame_age_s_last": 0.0, "frame_age_s_max": 0.0}
         self.session = ""
         #: True from taking a cloud until its result is published (the replay waits on it).
         self.busy = False
@@ -387,7 +396,13 @@ class LioTask:
         return self.counters["skipped"]
 
     def status(self) -> Dict[str, Any]:
-        return dict(self.snap, **self.counters, session=self.session or self.snap.get("session", ""))
+        return dict(self.snap, **self.counters, **self.age, session=self.session or self.snap.get("session", ""))
+
+    def note_age(self, cloud: PointCloud) -> None:
+        end = frame_end(cloud)
+        age = round(float(cloud.recv) - end, 3)
+        self.age["frame_age_s_last"] = age
+        self.age["frame_age_s_max"] = max(self.age["frame_age_s_max"], age)
 
     def idle(self) -> bool:
         """For replay: no frame in hand, or one waiting for IMU samples not replayed yet while the
@@ -457,6 +472,7 @@ async def _run(app: "App", task: LioTask, state: TaskState) -> None:
                     await _await_imu(app, task, hold, imus, need, deadline)
                 batch = hold.release(need, deadline)
                 task.counters["skipped"] = clouds.dropped
+                task.note_age(cloud)
                 t0 = time.perf_counter()
                 msg, task.snap = await loop.run_in_executor(task.pool, task.step_fn, batch, cloud)
                 if msg is not None:
