@@ -55,6 +55,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from algos import correlative, se2
+from algos.placesearch import PlaceParams, PlaceSearch, submap_points
 from algos.icp import IcpParams, IcpResult, Matcher
 from algos.icp_reference import Reference
 from algos.icp_table import build_table, transform_table
@@ -67,6 +68,8 @@ class LoopParams:
 
     graph: PoseGraphParams
     search: correlative.CorrelativeParams
+    #: the place search over every older submap (algos/placesearch.py; ``after`` 0 = off)
+    place: PlaceParams
     node_distance: float
     node_angle: float
     node_max_points: int
@@ -137,6 +140,7 @@ class _Pending:
     delta: np.ndarray  # the correction it implies, in the frame of node_j
     made: int
     wide: bool = False  # found by the wide search (its partner is looked for where it says we are)
+    place: bool = False  # found by the place search (its partner must be another place hit)
 
 
 class _ScanLinks:
@@ -188,6 +192,8 @@ class LoopCloser:
         self._since_opt = 0
         self._dirty = False
         self._wide_cursor = -1
+        self.place = PlaceSearch(params.place)
+        self._loop_travel = 0.0  # travel at the newest node of the last accepted loop
         self._doubt = 0.0  # doubt (m) of the scans since the last node (add)
         #: the nodes holding a matcher table, least recently used first (``_table``)
         self._tables: "OrderedDict[int, Node]" = OrderedDict()
@@ -323,11 +329,12 @@ class LoopCloser:
         return ref, np.concatenate([t[:, :2] for t in tables]) if tables else np.zeros((0, 2))
 
     def verify(self, k: int, j: int, guess: Optional[np.ndarray] = None,
-               wide: Optional[correlative.CorrelativeParams] = None) -> Tuple[Optional[IcpResult], str]:
+               wide: Optional[correlative.CorrelativeParams] = None, min_score: float = -1.0) -> Tuple[Optional[IcpResult], str]:
         """Match node ``j``'s scan onto node ``k``'s submap from ``guess`` (default the graph's);
-        (result, "") when it passes score, degeneracy and covariance checks, else (result or None,
-        reason). ``wide``: search that window first (the wide search), then as usual."""
+        (result, "") when it passes score (``min_score``, default ``loop_min_score``), degeneracy and
+        covariance checks, else (result or None, reason). ``wide``: search that window first (the wide search)."""
         prm = self.params
+        min_score = prm.loop_min_score if min_score < 0 else min_score
         q = self.nodes[j].points.astype(np.float64)
         q = q[np.isfinite(q[:, 0]) & np.isfinite(q[:, 1])]
         if q.shape[0] < 20:
@@ -344,7 +351,7 @@ class LoopCloser:
                 return None, "wide_score"
             guess = cw.pose
         res = self.matcher.match(ref, q, guess)
-        if wide is not None or not res.ok or res.score < prm.loop_min_score:
+        if wide is not None or not res.ok or res.score < min_score:
             self.counters["correlative"] += 1
             c = correlative.match(ref_pts, q, guess, prm.search)
             if c.score < prm.correlative_min_score:
@@ -352,7 +359,7 @@ class LoopCloser:
             res = self.matcher.match(ref, q, c.pose)
         if not res.ok:
             return res, res.reason or "icp_failed"
-        if res.score < prm.loop_min_score:
+        if res.score < min_score:
             return res, "score"
         if res.degenerate:
             return res, "degenerate"
@@ -367,6 +374,8 @@ class LoopCloser:
         found = False
         for k in self.candidates(j):
             found = self._try(k, j) or found
+        if prm.place.after > 0 and (self.place.active() or self.nodes[j].travel - self._loop_travel >= prm.place.after):
+            self._place(j)
         if prm.loop_global_every <= 0 or found:
             return
         for p in [p for p in self.pending if p.wide and p.node_j != j]:
@@ -380,31 +389,47 @@ class LoopCloser:
                 if self._try(k, j, guess=guess, wide=wide):
                     return
 
+    def _place(self, j: int) -> None:
+        """A step of the place search at node ``j``; a hit is verified and waits for a confirming one
+        (not the drift gate: it is for corrections the estimate's drift explains, and these are not)."""
+        w = self.params.loop_submap_nodes
+        old, _ = self._older(j)
+        centres = old[old % (2 * w + 1) == w]
+        hit = self.place.step(j, centres, lambda k: submap_points(self.nodes, self.graph.pose_array(), k, w),
+                              lambda q: self.nodes[q].points, self.graph.pose_array())
+        if hit is not None:
+            self.counters["place_hits"] = self.counters.get("place_hits", 0) + 1
+            self._try(hit.submap, hit.query, guess=hit.pose, place=True, made=j)
+
     def _try(self, k: int, j: int, guess: Optional[np.ndarray] = None,
-             wide: Optional[correlative.CorrelativeParams] = None) -> bool:
-        """Verify one candidate and decide (accept, wait for a partner, reject); True unless rejected."""
+             wide: Optional[correlative.CorrelativeParams] = None, place: bool = False, made: int = -1) -> bool:
+        """Verify one candidate and decide (accept, wait for a partner, reject); True unless rejected.
+        ``place``: a place search hit (no drift gate, accepted only with another agreeing place hit)."""
         prm = self.params
         self.counters["loops_tried"] += 1
-        res, why = self.verify(k, j, guess, wide)
+        res, why = self.verify(k, j, guess, wide, prm.place.icp_min_score if place else -1.0)
         if why or res is None:
             self._reject(why or "no_result")
             return False
         z = res.pose
         info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
         delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
-        if prm.loop_max_chi2 > 0:
+        if prm.loop_max_chi2 > 0 and not place:
             near = gate_information(info, self.graph_distance(k, j), prm.drift_xy_per_m, prm.drift_yaw_per_m)
             if float(delta @ near @ delta) > prm.loop_max_chi2:
                 self._reject("drift")
                 return False
-        cand = _Pending(k, j, z, info, delta, j, wide=wide is not None)
+        cand = _Pending(k, j, z, info, delta, made if made >= 0 else j, wide=wide is not None, place=place)
         small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
-        partner = next((p for p in self.pending if p.node_j != j and self._agree(p, cand)), None)
-        if (small and wide is None) or partner is not None:
+        partner = next((p for p in self.pending if p.node_j != j and p.place == place and self._agree(p, cand)), None)
+        if (small and wide is None and not place) or partner is not None:
             self._accept(cand)
             if partner is not None:
                 self._accept(partner)
                 self.pending.remove(partner)
+            if place:  # solve at once: the local searches judge the next nodes by the corrected graph
+                self.place.reset()
+                self._since_opt = max(self._since_opt, prm.optimize_every)
         else:
             self.pending.append(cand)
             self.counters["loops_pending"] = self.counters.get("loops_pending", 0) + 1
@@ -473,14 +498,16 @@ class LoopCloser:
         return d if math.isfinite(d) else abs(float(travel[j] - travel[i]))
 
     def _agree(self, a: _Pending, b: _Pending) -> bool:
-        """Two matches imply the same correction (compared at ``b``'s node, moved along the chain)."""
+        """Two matches imply the same correction (compared at ``b``'s node, moved along the chain;
+        two place hits within the place search's tolerance, a few metres of chain apart)."""
         prm = self.params
+        axy, ayaw = (prm.place.agree_xy, prm.place.agree_yaw) if a.place and b.place else (prm.loop_agree_xy, prm.loop_agree_yaw)
         X = self.graph.poses
         # a's correction expressed at b's node: where a says node_j(a) is, carried by the chain to b
         moved = se2.compose(se2.compose(X[a.node_i], a.z), se2.between(X[a.node_j], X[b.node_j]))
         da = se2.between(X[b.node_j], moved)
         d = da - b.delta
-        return math.hypot(d[0], d[1]) <= prm.loop_agree_xy and abs(se2.wrap(d[2])) <= prm.loop_agree_yaw
+        return math.hypot(d[0], d[1]) <= axy and abs(se2.wrap(d[2])) <= ayaw
 
     def _accept(self, c: _Pending) -> None:
         prm = self.params
@@ -489,6 +516,7 @@ class LoopCloser:
         self.graph.add_edge(c.node_i, c.node_j, c.z, c.info, kind=LOOP, gate_information=gate)
         self.counters["loops_accepted"] += 1
         self._dirty = True
+        self._loop_travel = max(self._loop_travel, self.nodes[c.node_j].travel)
 
     def _reject(self, why: str) -> None:
         self.counters["loops_rejected"] += 1

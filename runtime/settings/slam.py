@@ -52,6 +52,21 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_global_candidates: Annotated[int, doc("wide search: candidates tried per node (in turns along the trajectory)", ge=1)] = 3
     search_global_resolution: Annotated[float, doc("wide search: correlative grid cell", "m", gt=0)] = 0.25
     search_global_window_xy: Annotated[float, doc("wide search: the correlative window around the old node itself", "m", gt=0)] = 8.0
+    loop_place_after: Annotated[float, doc("place search (algos/placesearch.py): match a node against every older submap over the whole turn once this much travel passed without an accepted loop (0 = off)", "m", ge=0)] = 0.0
+    loop_place_submaps: Annotated[int, doc("place search: submaps matched per loop search (the bound per node; a pass spans several nodes)", ge=1)] = 10
+    loop_place_resolution: Annotated[float, doc("place search: correlative grid cell", "m", gt=0)] = 0.3
+    loop_place_window_xy: Annotated[float, doc("place search: +- this around each submap's centre node", "m", gt=0)] = 8.0
+    loop_place_levels: Annotated[int, doc("place search: coarse level (blocks of 2^k cells)", ge=0, le=6)] = 4
+    loop_place_max_points: Annotated[int, doc("place search: at most this many query points", ge=10)] = 100
+    loop_place_max_range: Annotated[float, doc("place search: query points within this range (fewer rotation steps)", "m", gt=0)] = 20.0
+    loop_place_min_score: Annotated[float, doc("place search: a pass's best scores at least this ...", ge=0, le=1)] = 0.65
+    loop_place_margin: Annotated[float, doc("... and this much more than the best at a distinct place (look-alike wings)", ge=0, le=1)] = 0.1
+    loop_place_distinct_xy: Annotated[float, doc("place search: two matches implying query poses further apart than this are distinct places", "m", gt=0)] = 2.0
+    loop_place_contenders: Annotated[int, doc("place search: a hit's confirming pass (a later node) searches the first pass's best this many submaps", ge=1)] = 8
+    loop_place_confirm_nodes: Annotated[int, doc("place search: ... from the node this many nodes after the hit's (a second, independent match)", ge=1)] = 4
+    loop_place_icp_min_score: Annotated[float, doc("place search: a hit's ICP refine explains at least this fraction of the scan (the correlative score and the margin are the evidence; the refine places it)", ge=0, le=1)] = 0.15
+    loop_place_agree_xy: Annotated[float, doc("place search: a hit is accepted with a confirming hit whose correction agrees within this ...", "m", gt=0)] = 0.5
+    loop_place_agree_yaw: Annotated[float, doc("... and this", "rad", gt=0)] = 0.05
     node_cover_xy: Annotated[float, doc("a node within this of an older node (by the graph, loop_min_travel back) keeps only its pose: no scan, no loop points (0 = keep all)", "m", ge=0)] = 0.4
     node_cover_yaw: Annotated[float, doc("... and within this turn of it", "rad", ge=0)] = 0.35
     max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~9 KB a node at 1440 beams: its ranges and 360 points)", ge=0)] = 3000

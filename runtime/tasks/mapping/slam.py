@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 from algos import se2
 from algos.correlative import CorrelativeParams
 from algos.loops import LoopCloser, LoopParams
+from algos.placesearch import PlaceParams
 from algos.posegraph import LOOP, PoseGraphParams
 from algos.grid import OccupancyGrid
 from runtime.messages import LaserScan, RegisteredScan
@@ -65,6 +66,7 @@ def loop_params(s: SlamSettings, odometry: OdometrySettings) -> LoopParams:
         s, LoopParams,
         graph=to_params(s, PoseGraphParams, prefix="graph_"),
         search=to_params(s, CorrelativeParams, prefix="search_"),
+        place=to_params(s, PlaceParams, prefix="loop_place_"),
         max_segment_length=odometry.max_segment_length,
         normal_window=odometry.normal_window,
         max_flatness=odometry.max_flatness,
