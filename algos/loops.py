@@ -414,6 +414,9 @@ class LoopCloser:
         z = res.pose
         info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
         delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
+        if place and math.hypot(delta[0], delta[1]) > prm.place.max_drift * self.graph_distance(k, j):
+            self._reject("place_drift")  # beyond any odometry's drift (a first visit to a look-alike)
+            return False
         if prm.loop_max_chi2 > 0 and not place:
             near = gate_information(info, self.graph_distance(k, j), prm.drift_xy_per_m, prm.drift_yaw_per_m)
             if float(delta @ near @ delta) > prm.loop_max_chi2:

@@ -64,6 +64,10 @@ class PlaceParams:
     #: two hits agree when their corrections differ by at most this (m, rad)
     agree_xy: float
     agree_yaw: float
+    #: a hit's correction is at most this per metre between its nodes through the graph (the
+    #: caller's gate): a far looser law than the drift gate's, but a first visit to a look-alike
+    #: place (a corridor 17 m along, after 17 m) is beyond any odometry's drift
+    max_drift: float
 
 
 @dataclass

@@ -67,6 +67,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     loop_place_icp_min_score: Annotated[float, doc("place search: a hit's ICP refine explains at least this fraction of the scan (the correlative score and the margin are the evidence; the refine places it)", ge=0, le=1)] = 0.15
     loop_place_agree_xy: Annotated[float, doc("place search: a hit is accepted with a confirming hit whose correction agrees within this ...", "m", gt=0)] = 0.5
     loop_place_agree_yaw: Annotated[float, doc("... and this", "rad", gt=0)] = 0.05
+    loop_place_max_drift: Annotated[float, doc("place search: a hit's correction is at most this fraction of the travel between its nodes through the graph (a first visit to a look-alike place is not drift; the hospital's revisits: 2-12 %)", ge=0)] = 0.2
     node_cover_xy: Annotated[float, doc("a node within this of an older node (by the graph, loop_min_travel back) keeps only its pose: no scan, no loop points (0 = keep all)", "m", ge=0)] = 0.4
     node_cover_yaw: Annotated[float, doc("... and within this turn of it", "rad", ge=0)] = 0.35
     max_node_scans: Annotated[int, doc("nodes keeping their scan and points at most, the oldest dropped first (0 = no cap; ~9 KB a node at 1440 beams: its ranges and 360 points)", ge=0)] = 3000
