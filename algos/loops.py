@@ -26,13 +26,14 @@ odometry edge between consecutive nodes, and looks for loops:
   between its nodes *through the graph* (:meth:`LoopCloser.graph_distance`: loops the estimate
   already satisfies make two places a long walk apart close). Off by default: a laser-only front
   end's errors are jumps at fast turns, not drift per metre, and loops are what corrects them.
-* **Wide search** (``loop_global_every`` > 0), for drift beyond the local window (metres after a
-  long walk, as on the hospital log): at every k-th node whose local search found nothing, older
-  nodes out to ``loop_global_max_radius`` (the same radius law, a larger cap), in turns, are asked
-  "is this node at that one's place": a correlative window of ``search_global_window_xy`` around
-  the old node itself (cells of ``search_global_resolution``), then locally and by ICP. Such a match is never accepted alone: the
-  next nodes are matched (local window) where it says they are, against the old node nearest to
-  that place, and only an agreeing second match accepts both.
+* **Wide search** (``loop_global_every`` > 0): at every k-th node whose local search found nothing,
+  older nodes out to ``loop_global_max_radius`` (the same radius law), in turns, are searched in a
+  window of ``search_global_window_xy`` around the old node itself, then locally and by ICP; never
+  accepted alone: the next nodes are matched where it says they are, and an agreeing one accepts both.
+* **Place search** (``loop_place_after`` > 0, :mod:`algos.placesearch`), for an estimate off beyond
+  any window (the hospital laser only: 3-9 m, then 100 m): every older submap over the whole turn, a
+  few per node; a hit beats every distinct place by a margin and needs an agreeing confirming hit;
+  no drift gate, only a bound of ``max_drift`` per metre between its nodes through the graph.
 * **Optimisation.** :class:`algos.posegraph.PoseGraph` (sparse LM, dynamic covariance scaling on
   loop edges judged against the drift expected over the loop's travel). At most every
   ``optimize_every`` nodes, ``max_iterations`` steps: bounded per call.
@@ -68,8 +69,7 @@ class LoopParams:
 
     graph: PoseGraphParams
     search: correlative.CorrelativeParams
-    #: the place search over every older submap (algos/placesearch.py; ``after`` 0 = off)
-    place: PlaceParams
+    loop_place: PlaceParams  # the place search (algos/placesearch.py; ``after`` 0 = off)
     node_distance: float
     node_angle: float
     node_max_points: int
@@ -98,8 +98,7 @@ class LoopParams:
     loop_max_chi2: float
     drift_xy_per_m: float
     drift_yaw_per_m: float
-    #: a scan whose front-end match failed (its pose is the prior's) counts as this much more travel
-    #: for the drift gate and its odometry edge (0 = no such term; see :meth:`LoopCloser.add`)
+    #: a failed front-end match counts as this much more travel (drift gate, odometry edge; LoopCloser.add)
     drift_unmatched_m: float
     correlative_min_score: float
     #: wide search (see the module doc): at every k-th node whose local search found nothing (0 = off)
@@ -192,7 +191,7 @@ class LoopCloser:
         self._since_opt = 0
         self._dirty = False
         self._wide_cursor = -1
-        self.place = PlaceSearch(params.place)
+        self.place = PlaceSearch(params.loop_place)
         self._loop_travel = 0.0  # travel at the newest node of the last accepted loop
         self._doubt = 0.0  # doubt (m) of the scans since the last node (add)
         #: the nodes holding a matcher table, least recently used first (``_table``)
@@ -268,9 +267,8 @@ class LoopCloser:
         return old, travel[old]
 
     def _older_nodes(self, j: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`_older` nodes with their distance from node ``j`` by the graph and the search radius
-        for each (``loop_radius`` grown with the travel since, before any cap: the local and the wide
-        search cap it differently)."""
+        """:meth:`_older` nodes, their distance from node ``j`` by the graph and their search radius
+        (``loop_radius`` grown with the travel since; the local and the wide search cap it differently)."""
         prm = self.params
         old, since = self._older(j)
         if old.size == 0:
@@ -374,7 +372,7 @@ class LoopCloser:
         found = False
         for k in self.candidates(j):
             found = self._try(k, j) or found
-        if prm.place.after > 0 and (self.place.active() or self.nodes[j].travel - self._loop_travel >= prm.place.after):
+        if prm.loop_place.after > 0 and (self.place.active() or self.nodes[j].travel - self._loop_travel >= prm.loop_place.after):
             self._place(j)
         if prm.loop_global_every <= 0 or found:
             return
@@ -390,15 +388,12 @@ class LoopCloser:
                     return
 
     def _place(self, j: int) -> None:
-        """A step of the place search at node ``j``; a hit is verified and waits for a confirming one
-        (not the drift gate: it is for corrections the estimate's drift explains, and these are not)."""
-        w = self.params.loop_submap_nodes
+        """A step of the place search at node ``j`` (module doc); a hit is verified, then waits for its confirmation."""
+        w, X = self.params.loop_submap_nodes, self.graph.pose_array()
         old, _ = self._older(j)
-        centres = old[old % (2 * w + 1) == w]
-        hit = self.place.step(j, centres, lambda k: submap_points(self.nodes, self.graph.pose_array(), k, w),
-                              lambda q: self.nodes[q].points, self.graph.pose_array())
+        hit = self.place.step(j, old[old % (2 * w + 1) == w], lambda k: submap_points(self.nodes, X, k, w),
+                              lambda q: self.nodes[q].points, X)
         if hit is not None:
-            self.counters["place_hits"] = self.counters.get("place_hits", 0) + 1
             self._try(hit.submap, hit.query, guess=hit.pose, place=True, made=j)
 
     def _try(self, k: int, j: int, guess: Optional[np.ndarray] = None,
@@ -407,21 +402,18 @@ class LoopCloser:
         ``place``: a place search hit (no drift gate, accepted only with another agreeing place hit)."""
         prm = self.params
         self.counters["loops_tried"] += 1
-        res, why = self.verify(k, j, guess, wide, prm.place.icp_min_score if place else -1.0)
+        res, why = self.verify(k, j, guess, wide, prm.loop_place.icp_min_score if place else -1.0)
         if why or res is None:
-            self._reject(why or "no_result")
-            return False
+            return self._reject(why or "no_result")
         z = res.pose
         info = information_from_covariance(res.covariance, (prm.loop_sigma_xy, prm.loop_sigma_xy, prm.loop_sigma_yaw))
         delta = se2.between(self.graph.poses[j], se2.compose(self.graph.poses[k], z))
-        if place and math.hypot(delta[0], delta[1]) > prm.place.max_drift * self.graph_distance(k, j):
-            self._reject("place_drift")  # beyond any odometry's drift (a first visit to a look-alike)
-            return False
+        if place and math.hypot(delta[0], delta[1]) > prm.loop_place.max_drift * self.graph_distance(k, j):
+            return self._reject("place_drift")  # beyond any odometry's drift (a first visit to a look-alike)
         if prm.loop_max_chi2 > 0 and not place:
             near = gate_information(info, self.graph_distance(k, j), prm.drift_xy_per_m, prm.drift_yaw_per_m)
             if float(delta @ near @ delta) > prm.loop_max_chi2:
-                self._reject("drift")
-                return False
+                return self._reject("drift")
         cand = _Pending(k, j, z, info, delta, made if made >= 0 else j, wide=wide is not None, place=place)
         small = math.hypot(delta[0], delta[1]) <= prm.loop_free_xy and abs(delta[2]) <= prm.loop_free_yaw
         partner = next((p for p in self.pending if p.node_j != j and p.place == place and self._agree(p, cand)), None)
@@ -501,10 +493,9 @@ class LoopCloser:
         return d if math.isfinite(d) else abs(float(travel[j] - travel[i]))
 
     def _agree(self, a: _Pending, b: _Pending) -> bool:
-        """Two matches imply the same correction (compared at ``b``'s node, moved along the chain;
-        two place hits within the place search's tolerance, a few metres of chain apart)."""
+        """Two matches imply the same correction (at ``b``'s node, moved along the chain; place hits: their own tolerance)."""
         prm = self.params
-        axy, ayaw = (prm.place.agree_xy, prm.place.agree_yaw) if a.place and b.place else (prm.loop_agree_xy, prm.loop_agree_yaw)
+        axy, ayaw = (prm.loop_place.agree_xy, prm.loop_place.agree_yaw) if a.place and b.place else (prm.loop_agree_xy, prm.loop_agree_yaw)
         X = self.graph.poses
         # a's correction expressed at b's node: where a says node_j(a) is, carried by the chain to b
         moved = se2.compose(se2.compose(X[a.node_i], a.z), se2.between(X[a.node_j], X[b.node_j]))
@@ -521,9 +512,11 @@ class LoopCloser:
         self._dirty = True
         self._loop_travel = max(self._loop_travel, self.nodes[c.node_j].travel)
 
-    def _reject(self, why: str) -> None:
+    def _reject(self, why: str) -> bool:
+        """Count a rejection (and why); False, for the caller to return."""
         self.counters["loops_rejected"] += 1
         self.rejected[why] = self.rejected.get(why, 0) + 1
+        return False
 
     # -- output ------------------------------------------------------------------------------------
     def optimize(self, iterations: int = 0, max_seconds: float = 0.0) -> None:
@@ -595,7 +588,7 @@ class LoopCloser:
     def status(self) -> Dict[str, object]:
         s = self.solve_seconds
         return {
-            "counters": dict(self.counters),
+            "counters": {**self.counters, **(self.place.counters if self.params.loop_place.after > 0 else {})},
             "rejected": dict(self.rejected),
             "loop_edges": self.graph.loop_count(),
             "solve_s_max": round(max(s), 4) if s else 0.0,

@@ -145,7 +145,7 @@ def test_a_pass_between_two_copies_has_no_hit() -> None:
     sub = sub[np.isfinite(sub[:, 0])]
     query = _scan(world, np.array([5.0, 2.0, 0.4]))
     od = OdometrySettings()
-    prm = loop_params(SlamSettings(enabled=True, loop_place_after=1.0, loop_place_submaps=10), od).place
+    prm = loop_params(SlamSettings(enabled=True, loop_place_after=1.0, loop_place_submaps=10), od).loop_place
     poses = np.array([centre, centre + np.array([WING_DX, 0.0, 0.0])])
     for centres, hit in ((np.array([0, 1]), False), (np.array([0]), True)):
         search = PlaceSearch(prm)

@@ -66,7 +66,7 @@ def loop_params(s: SlamSettings, odometry: OdometrySettings) -> LoopParams:
         s, LoopParams,
         graph=to_params(s, PoseGraphParams, prefix="graph_"),
         search=to_params(s, CorrelativeParams, prefix="search_"),
-        place=to_params(s, PlaceParams, prefix="loop_place_"),
+        loop_place=to_params(s, PlaceParams, prefix="loop_place_"),
         max_segment_length=odometry.max_segment_length,
         normal_window=odometry.normal_window,
         max_flatness=odometry.max_flatness,
