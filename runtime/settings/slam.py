@@ -53,7 +53,7 @@ class SlamSettings(Section, frozen=True, kw_only=True):
     search_global_resolution: Annotated[float, doc("wide search: correlative grid cell", "m", gt=0)] = 0.25
     search_global_window_xy: Annotated[float, doc("wide search: the correlative window around the old node itself", "m", gt=0)] = 8.0
     loop_place_after: Annotated[float, doc("place search (algos/placesearch.py): match a node against every older submap over the whole turn once this much travel passed without an accepted loop (0 = off)", "m", ge=0)] = 0.0
-    loop_place_submaps: Annotated[int, doc("place search: submaps matched per loop search (the bound per node; a pass spans several nodes)", ge=1)] = 10
+    loop_place_submaps: Annotated[int, doc("place search: submaps matched per loop search (the bound per node; a pass spans several nodes)", ge=1)] = 5
     loop_place_resolution: Annotated[float, doc("place search: correlative grid cell", "m", gt=0)] = 0.3
     loop_place_window_xy: Annotated[float, doc("place search: +- this around each submap's centre node", "m", gt=0)] = 8.0
     loop_place_levels: Annotated[int, doc("place search: coarse level (blocks of 2^k cells)", ge=0, le=6)] = 4
