@@ -90,9 +90,11 @@ def _path() -> Tuple[np.ndarray, np.ndarray]:
 
 
 def _closer(place: bool) -> LoopCloser:
+    """No local search (a radius of 1 mm), and a whole pass at every loop search (100 submaps), so
+    the outcome does not hang on which nodes the passes happen to query."""
     od = OdometrySettings()
     s = SlamSettings(enabled=True, loop_radius=1e-3, loop_radius_per_m=0.0, loop_max_radius=1e-3, loop_min_travel=15.0,
-                     loop_place_after=20.0 if place else 0.0, loop_place_max_range=12.0)
+                     loop_place_after=20.0 if place else 0.0, loop_place_max_range=12.0, loop_place_submaps=100)
     return LoopCloser(loop_params(s, od), icp_params(od))
 
 
