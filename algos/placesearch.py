@@ -122,7 +122,8 @@ class PlaceSearch:
         if self._pass is None:
             confirming = bool(self._confirm)
             query = min(j, self._confirm_query) if confirming else j
-            todo = [k for k in self._confirm if k in set(centres.tolist())] if confirming else [int(k) for k in centres]
+            todo = [int(k) for k in centres]
+            todo = [k for k in self._confirm if k in set(todo)] if confirming else todo
             self._confirm = []
             if not todo:
                 return None

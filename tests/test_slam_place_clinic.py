@@ -1,14 +1,15 @@
 """The place search closes a hospital revisit that the local and wide searches miss (issue 16).
 
 fr-clinic, two stretches of the log: the first visit (log time 260-480 s after its first scan) and
-the revisit 1,050 s later (1520-1640 s), which the laser-only replay reaches 3-9 m and 5-9 deg off
-(after 423 m of travel; docs/benchmarks.md, "place search"). Here each stretch keeps the log's own
-odometry and the revisit is moved by a rigid error as large (``ERROR``), so the test does not
-depend on the front end: by the graph the revisit is 8 m from where it is, beyond the local
-search's radius, and the wide search of ``config/carmen-laser-slam.toml`` accepted no loop between
-the stretches (measured when written: 0 loops across them, the 62 relations across them 9.28 m off).
-With ``[slam] loop_place_after`` the place search matches the revisit's nodes against every older
-submap over the whole turn, a hit and its confirming hit agree, and the relations across the
+the revisit 1,050 s later (1520-1720 s), which the laser-only replay reaches 3-9 m and 5-9 deg off
+(after 423 m of travel; docs/benchmarks.md, issue 16, "positions are metres off"). Here each
+stretch keeps the log's own odometry and the revisit is moved by a rigid error as large
+(``ERROR``), so the test does not depend on the front end: by the graph the revisit is 8 m from
+where it is, beyond the local search's radius, and the wide search (``config/carmen-laser-slam.toml``
+before the place search: every 4th node, out to 50 m) accepts no loop between the stretches
+(measured when written: 0 loops across them, the 62 relations across them 9.28 m off). With the
+profile's place search (``[slam] loop_place_after``) the revisit's nodes are matched against every
+older submap over the whole turn, a hit and its confirming hit agree, and the relations across the
 stretches come within 0.5 m (measured: 6 place hits, 53 loop edges across, 0.099 m).
 
 About 4 s of CPU.
@@ -86,13 +87,13 @@ def _across(s: Dict[str, Any], closer: LoopCloser, poses: np.ndarray) -> Tuple[f
 
 
 def test_without_the_place_search_the_revisit_stays_off(stretches: Dict[str, Any]) -> None:
-    closer, poses = _run(stretches, loop_place_after=0.0)
+    closer, poses = _run(stretches, loop_place_after=0.0, loop_global_every=4)  # the wide search, as the profile had it
     err, joins = _across(stretches, closer, poses)
     assert joins == 0 and err > 5.0, (err, joins, closer.status())
 
 
 def test_the_place_search_closes_the_revisit(stretches: Dict[str, Any]) -> None:
-    closer, poses = _run(stretches, loop_place_after=30.0, loop_global_every=0)
+    closer, poses = _run(stretches)  # the profile: the place search, no wide search
     err, joins = _across(stretches, closer, poses)
     st = closer.status()
     assert closer.place.counters["place_hits"] >= 2, st
