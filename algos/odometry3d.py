@@ -32,7 +32,7 @@ Per frame (points in the sensor frame, one stamp):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -107,6 +107,46 @@ class Frame3D:
     frame_index: np.ndarray
 
 
+class PoseTrack:
+    """The trajectory so far: stamps ``(N,)`` and world-from-sensor poses as ``(N, 3, 4)`` (the last
+    row of a pose is constant), in two buffers that grow by half when full.
+
+    Why not a list of 4x4 arrays: each frame's pose was an ndarray object plus its 128-byte buffer,
+    ~260 bytes a frame in small blocks of glibc's heap, interleaved with the frame's temporaries, and
+    the one structure of the odometry that grows with the run by design (a 30 min walk: 18,000
+    frames). Here a frame costs 104 bytes in two blocks that are reallocated a few dozen times a run."""
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._t = np.zeros(0)
+        self._P = np.zeros((0, 3, 4))
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def stamps(self) -> np.ndarray:
+        """``(N,)`` (a view: copy to keep)."""
+        return self._t[: self._n]
+
+    def append(self, stamp: float, pose: np.ndarray) -> None:
+        if self._n == self._t.shape[0]:
+            cap = max(1024, self._n + self._n // 2)
+            t, P = np.empty(cap), np.empty((cap, 3, 4))
+            t[: self._n], P[: self._n] = self._t[: self._n], self._P[: self._n]
+            self._t, self._P = t, P
+        self._t[self._n] = stamp
+        self._P[self._n] = pose[:3]
+        self._n += 1
+
+    def poses(self) -> np.ndarray:
+        """``(N, 4, 4)`` (a copy)."""
+        out = np.zeros((self._n, 4, 4))
+        out[:, :3] = self._P[: self._n]
+        out[:, 3, 3] = 1.0
+        return out
+
+
 class Odometry3D:
     """Stateful 3D odometry (see the module doc); world = the first frame's sensor frame, or the
     ``initial`` pose given (a gravity-aligned start)."""
@@ -120,8 +160,8 @@ class Odometry3D:
         self.pose = np.eye(4) if initial is None else np.array(initial, dtype=np.float64)
         self.delta = np.eye(4)
         self._key_pose: Optional[np.ndarray] = None
-        self.stamps: List[float] = []
-        self.poses: List[np.ndarray] = []
+        #: the trajectory (:meth:`trajectory`)
+        self.track = PoseTrack()
         self.frames = 0
         self.keyframes = 0
         #: frames whose registration matched fewer than ``min_inliers`` points (the prediction was kept)
@@ -138,6 +178,11 @@ class Odometry3D:
         #: the stamp of the last frame whose registration was accepted, and the rejected ones since
         self._registered_at: Optional[float] = None
         self._rejected_run = 0
+
+    @property
+    def stamps(self) -> np.ndarray:
+        """The frames' stamps so far (a view of :attr:`track`)."""
+        return self.track.stamps
 
     def prediction(self, imu_rotation: Optional[np.ndarray] = None, stamp: Optional[float] = None,
                    imu_motion: Optional[ImuMotion] = None) -> np.ndarray:
@@ -157,7 +202,7 @@ class Odometry3D:
         ``v`` the level velocity at the last frame (:attr:`world_velocity`, z 0: the prior holds the
         height, the registration moves it): a walker stopping at a corner within a skipped stretch is
         predicted where he stopped, not a metre on."""
-        if imu_motion is not None and stamp is not None and self.stamps:
+        if imu_motion is not None and stamp is not None and len(self.track):
             R_rel, _A, D = imu_motion
             dt = float(stamp) - self.stamps[-1]
             v = (self.world_velocity if self.world_velocity is not None else self.pose[:3, :3] @ self.velocity[0]).copy()
@@ -167,7 +212,7 @@ class Odometry3D:
             out[:3, 3] = self.pose[:3, 3] + v * dt + D
             return out
         d = self.delta.copy()
-        if stamp is not None and self.stamps:
+        if stamp is not None and len(self.track):
             dt = float(stamp) - self.stamps[-1]
             v, w = self.velocity
             d[:3, :3] = se3.so3_exp(w * dt)
@@ -182,7 +227,7 @@ class Odometry3D:
         from before (carried on by the IMU's ``A``) when the frames are closer than
         :data:`MIN_VELOCITY_SPAN` or either pose is not a registration (``registered``: this one and the
         last one both are)."""
-        if not self.stamps:
+        if not len(self.track):
             return
         span = float(stamp) - self.stamps[-1]
         moved = pose[:3, 3] - self.pose[:3, 3]
@@ -294,8 +339,7 @@ class Odometry3D:
             self._key_pose = pose
             self.keyframes += 1
         self.frames += 1
-        self.stamps.append(float(stamp))
-        self.poses.append(pose)
+        self.track.append(float(stamp), pose)
         return Frame3D(float(stamp), pose, cov, its, n_in, rms, sigma, key, fw, fi if key else fi[:0])
 
     def reset_map(self) -> None:
@@ -308,7 +352,7 @@ class Odometry3D:
 
     def trajectory(self) -> tuple:
         """``(stamps (N,), poses (N, 4, 4))`` so far."""
-        return np.array(self.stamps), (np.stack(self.poses) if self.poses else np.zeros((0, 4, 4)))
+        return self.track.stamps.copy(), self.track.poses()
 
 
-__all__ = ["Frame3D", "Odometry3D", "Odometry3DParams"]
+__all__ = ["Frame3D", "Odometry3D", "Odometry3DParams", "PoseTrack"]

@@ -47,9 +47,29 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return first
 
 
+def _insert(buf: np.ndarray, n: int, pos: np.ndarray, values: np.ndarray) -> None:
+    """``buf[: n + m] = np.insert(buf[:n], pos, values)`` in place (``pos`` ascending, ``m`` values;
+    ``buf`` has room): the map's arrays stay in their buffers instead of a new array per update."""
+    m = pos.shape[0]
+    if m == 0:
+        return
+    at = pos + np.arange(m)  # where the values land (np.insert's rule: before buf[pos], in order)
+    old = np.ones(n + m, dtype=bool)
+    old[at] = False
+    buf[: n + m][old] = buf[:n].copy()  # (the copy: source and destination overlap)
+    buf[at] = values
+
+
 class VoxelMap:
     """Bounded local map of points, at most ``max_points_per_voxel`` per voxel of ``voxel_size``,
-    none further than ``max_distance`` from the last sensor position."""
+    none further than ``max_distance`` from the last sensor position.
+
+    Memory (issue 17): the points, keys, normals and pending flags live in buffers that grow by half
+    when full and are updated in place (:func:`_insert`, a compaction for the dropped points); each
+    update made four new arrays of the map's size that outlived the frame, interleaved with its
+    temporaries, and glibc's heap (whose mmap threshold rises to the largest block freed, so arrays
+    of a few MB come from the heap) grew around them: +17 MB of free but resident heap in 300 s of
+    walk while +3 MB were in use. ``points``, ``keys``, ``normals`` are views (copy to keep)."""
 
     def __init__(self, voxel_size: float, max_points_per_voxel: int, max_distance: float, max_points: int = 0) -> None:
         if voxel_size <= 0 or max_points_per_voxel < 1 or max_distance <= 0 or max_points < 0:
@@ -62,41 +82,81 @@ class VoxelMap:
         self.max_points = int(max_points)
         #: points the ``max_points`` cap dropped so far
         self.trimmed = 0
-        self.points = np.zeros((0, 3))
-        self.keys = np.zeros(0, dtype=np.int64)
-        self.normals = np.zeros((0, 3))
-        self._pending = np.zeros(0, dtype=bool)
+        self._n = 0
+        self._P = np.zeros((0, 3))
+        self._K = np.zeros(0, dtype=np.int64)
+        self._N = np.zeros((0, 3))
+        self._Q = np.zeros(0, dtype=bool)
         self._tree: Optional[cKDTree] = None
 
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) world points, sorted by voxel key (a view)."""
+        return self._P[: self._n]
+
+    @property
+    def keys(self) -> np.ndarray:
+        """(N,) their voxel keys, ascending (a view)."""
+        return self._K[: self._n]
+
+    @property
+    def normals(self) -> np.ndarray:
+        """(N, 3) their normals, NaN where none (a view)."""
+        return self._N[: self._n]
+
+    @property
+    def _pending(self) -> np.ndarray:
+        return self._Q[: self._n]
+
     def __len__(self) -> int:
-        return int(self.points.shape[0])
+        return self._n
 
     @property
     def empty(self) -> bool:
-        return self.points.shape[0] == 0
+        return self._n == 0
 
     def voxels(self) -> int:
         """Number of occupied voxels."""
-        return int(np.count_nonzero(np.diff(self.keys)) + 1) if self.keys.size else 0
+        return int(np.count_nonzero(np.diff(self.keys)) + 1) if self._n else 0
+
+    def _reserve(self, n: int) -> None:
+        cap = self._P.shape[0]
+        if n <= cap:
+            return
+        cap = max(n, cap + cap // 2, 1024)
+        old = self._n
+        P, K, N, Q = np.empty((cap, 3)), np.empty(cap, dtype=np.int64), np.empty((cap, 3)), np.empty(cap, dtype=bool)
+        P[:old], K[:old], N[:old], Q[:old] = self.points, self.keys, self.normals, self._pending
+        self._P, self._K, self._N, self._Q = P, K, N, Q
 
     def update(self, points_world: np.ndarray, sensor_position: np.ndarray) -> None:
         """Add points (world frame), then drop those further than ``max_distance`` from the sensor,
-        and beyond ``max_points`` the farthest (the ball shrinks for this update: see the class doc)."""
+        and beyond ``max_points`` the farthest (the ball shrinks for this update: see the class doc).
+        A voxel takes new points, in input order, until it holds ``max_points_per_voxel``; within a
+        voxel the older points come first."""
         pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(sensor_position, dtype=np.float64).reshape(3)
         if pts.shape[0]:
             near_new = np.einsum("ij,ij->i", pts - origin, pts - origin) <= self.max_distance ** 2
             pts = pts[near_new]
-            allp = np.concatenate([self.points, pts])
-            allk = np.concatenate([self.keys, voxel_keys(pts, self.voxel_size)])
-            alln = np.concatenate([self.normals, np.full(pts.shape, np.nan)])
-            allq = np.concatenate([self._pending, np.ones(pts.shape[0], dtype=bool)])
-            order = np.argsort(allk, kind="stable")  # existing points first within a voxel
-            k = allk[order]
-            start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-            rank = np.arange(k.size) - np.repeat(start, np.diff(np.r_[start, k.size]))
-            keep = order[rank < self.cap]
-            self.points, self.keys, self.normals, self._pending = allp[keep], allk[keep], alln[keep], allq[keep]
+            kn = voxel_keys(pts, self.voxel_size)
+            order = np.argsort(kn, kind="stable")
+            kn, pts = kn[order], pts[order]
+            # the points a voxel holds already, and each new point's rank among the new of its voxel
+            after = np.searchsorted(self.keys, kn, side="right")
+            held = after - np.searchsorted(self.keys, kn, side="left")
+            start = np.flatnonzero(np.r_[True, kn[1:] != kn[:-1]]) if kn.size else np.zeros(0, dtype=np.int64)
+            rank = np.arange(kn.size) - np.repeat(start, np.diff(np.r_[start, kn.size]))
+            take = held + rank < self.cap
+            kn, pts, after = kn[take], pts[take], after[take]
+            m = kn.size
+            self._reserve(self._n + m)
+            n = self._n
+            _insert(self._P, n, after, pts)
+            _insert(self._K, n, after, kn)
+            _insert(self._N, n, after, np.full(pts.shape, np.nan))
+            _insert(self._Q, n, after, np.ones(m, dtype=bool))
+            self._n = n + m
         d = self.points - origin
         d2 = np.einsum("ij,ij->i", d, d)
         near = d2 <= self.max_distance ** 2
@@ -107,13 +167,15 @@ class VoxelMap:
             self.trimmed += inside - self.max_points
             near &= nearest
         if not near.all():
-            self.points, self.keys = self.points[near], self.keys[near]
-            self.normals, self._pending = self.normals[near], self._pending[near]
+            k = int(np.count_nonzero(near))
+            for buf in (self._P, self._K, self._N, self._Q):
+                buf[:k] = buf[: self._n][near]
+            self._n = k
         self._tree = None
 
     def nbytes(self) -> int:
-        """Bytes of the map's arrays (not its KD-tree, which scipy allocates outside numpy)."""
-        return int(self.points.nbytes + self.keys.nbytes + self.normals.nbytes + self._pending.nbytes)
+        """Bytes of the map's buffers (their capacity; not its KD-tree, which scipy allocates outside numpy)."""
+        return int(self._P.nbytes + self._K.nbytes + self._N.nbytes + self._Q.nbytes)
 
     def estimate_normals(self, neighbours: int, planarity: float) -> int:
         """Normals of the points added since the last call, from their ``neighbours`` nearest map
@@ -151,10 +213,12 @@ class VoxelCloud:
     to it, so memory stays bounded on any length of run and the cloud stays evenly spread.
 
     Memory (issue 17, a 30 min run): points and intensities are kept as float32 (what ``cloud.pcd``
-    stores) in buffers that grow by half when full, and the voxel keys sorted beside them; a batch's
-    new voxels are found by binary search in those keys. So a keyframe costs its own points plus one
-    copy of the keys (8 bytes a point), not several copies of the whole cloud: 24-36 bytes a point
-    held, where the concatenating version held 40 and made about 60 more of temporaries per add."""
+    stores) in buffers that grow by half when full, and the voxel keys sorted beside them (in a
+    buffer of the same kind, inserted into in place: a new keys array per add outlived it, as the
+    map's did, see :class:`VoxelMap`); a batch's new voxels are found by binary search in those keys.
+    So a keyframe costs its own points plus a temporary copy of the keys, not several copies of the
+    whole cloud: 24-36 bytes a point held, where the concatenating version held 40 and made about 60
+    more of temporaries per add."""
 
     def __init__(self, voxel: float, max_points: int) -> None:
         if voxel <= 0 or max_points < 1:
@@ -164,7 +228,7 @@ class VoxelCloud:
         self._n = 0
         self._xyz = np.zeros((0, 3), dtype=np.float32)
         self._inten = np.zeros(0, dtype=np.float32)
-        self._keys = np.zeros(0, dtype=np.int64)  # sorted: the occupied voxels
+        self._K = np.zeros(0, dtype=np.int64)  # sorted in [:n]: the occupied voxels
 
     def __len__(self) -> int:
         return self._n
@@ -179,9 +243,13 @@ class VoxelCloud:
         """(N,) float32 (a view)."""
         return self._inten[: self._n]
 
+    @property
+    def _keys(self) -> np.ndarray:
+        return self._K[: self._n]
+
     def nbytes(self) -> int:
         """Bytes held by the buffers (their capacity, not only the points in use)."""
-        return int(self._xyz.nbytes + self._inten.nbytes + self._keys.nbytes)
+        return int(self._xyz.nbytes + self._inten.nbytes + self._K.nbytes)
 
     def _reserve(self, n: int) -> None:
         cap = self._xyz.shape[0]
@@ -190,8 +258,9 @@ class VoxelCloud:
         cap = max(n, cap + cap // 2, 1024)
         xyz = np.empty((cap, 3), dtype=np.float32)
         inten = np.empty(cap, dtype=np.float32)
-        xyz[: self._n], inten[: self._n] = self.points, self.intensity
-        self._xyz, self._inten = xyz, inten
+        keys = np.empty(cap, dtype=np.int64)
+        xyz[: self._n], inten[: self._n], keys[: self._n] = self.points, self.intensity, self._keys
+        self._xyz, self._inten, self._K = xyz, inten, keys
 
     def add(self, points: np.ndarray, intensity: Optional[np.ndarray] = None) -> None:
         """Add world points (and their intensities; zeros when absent)."""
@@ -203,21 +272,19 @@ class VoxelCloud:
         inside = pos < self._keys.size
         seen[inside] = self._keys[pos[inside]] == uk[inside]
         new = first[~seen]
-        m = self._n + new.size
+        n, m = self._n, self._n + new.size
         self._reserve(m)
-        self._xyz[self._n: m] = pts[new]
-        self._inten[self._n: m] = 0.0 if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(-1)[new]
+        self._xyz[n: m] = pts[new]
+        self._inten[n: m] = 0.0 if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(-1)[new]
+        _insert(self._K, n, pos[~seen], uk[~seen])
         self._n = m
-        self._keys = np.insert(self._keys, pos[~seen], uk[~seen])
         while self._n > self.max_points:
             self.voxel *= 2.0
-            self._keys, idx = np.unique(voxel_keys(self.points.astype(np.float64), self.voxel), return_index=True)
+            keys, idx = np.unique(voxel_keys(self.points.astype(np.float64), self.voxel), return_index=True)
             idx.sort()
             k = idx.size
-            self._xyz[:k], self._inten[:k] = self._xyz[idx], self._inten[idx]
+            self._xyz[:k], self._inten[:k], self._K[:k] = self._xyz[idx], self._inten[idx], keys
             self._n = k
-        if self._keys.size != self._n:  # pragma: no cover - invariant
-            raise AssertionError("voxel cloud keys out of step")
 
 
 __all__ = ["VoxelCloud", "VoxelMap", "voxel_downsample", "voxel_keys"]

@@ -15,7 +15,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import sys
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 MB = 1024.0 * 1024.0
 
@@ -57,14 +57,73 @@ def trim() -> bool:
     return bool(_TRIM(0)) if _TRIM is not None else False
 
 
+#: glibc's reservation for a thread's arena (``HEAP_MAX_SIZE`` on 64-bit: 2 x the 32 MiB mmap threshold maximum)
+ARENA_RESERVE = 64 << 20
+
+
+def _smaps(path: str) -> List[Tuple[int, int, str, str, float]]:
+    """``(start, end, perms, name, rss MiB)`` of every mapping in an smaps file."""
+    rows: List[Tuple[int, int, str, str, float]] = []
+    with open(path) as f:
+        for line in f:
+            head = line.split(None, 5)
+            if len(head) >= 5 and "-" in head[0] and not head[0].endswith(":"):  # range perms offset dev inode [path]
+                lo, hi = (int(v, 16) for v in head[0].split("-"))
+                rows.append((lo, hi, head[1], head[5].strip() if len(head) > 5 else "", 0.0))
+            elif head and head[0] == "Rss:" and rows:
+                lo, hi, perms, name, _ = rows[-1]
+                rows[-1] = (lo, hi, perms, name, int(head[1]) / 1024.0)
+    return rows
+
+
+def mappings(path: str = "/proc/self/smaps") -> Optional[Dict[str, float]]:
+    """Where the resident memory is, from ``/proc/self/smaps`` (MiB): ``heap_rss`` (glibc's main
+    arena, ``[heap]``), ``arena_rss`` (other threads' arenas: anonymous runs reserved
+    :data:`ARENA_RESERVE` at a time, the unused rest ``---p``), ``pymalloc_rss`` (1 MiB anonymous
+    mappings: CPython's small-object arenas), ``anon_rss`` (every other anonymous mapping: blocks above
+    glibc's mmap threshold, numpy's large arrays), ``file_rss`` (the interpreter, libraries, files) and
+    ``anon_maps`` (how many of the anonymous kind). None where the file is absent (not Linux).
+    Why: ``mallinfo2`` sees neither pymalloc's arenas (Python maps them itself) nor free pages a heap
+    keeps resident, so growth of RSS needs this split to be placed (issue 17)."""
+    try:
+        rows = _smaps(path)
+    except OSError:
+        return None
+    out = dict.fromkeys(("heap_rss", "arena_rss", "pymalloc_rss", "anon_rss", "file_rss"), 0.0)
+    maps, i = 0, 0
+    while i < len(rows):
+        lo, hi, perms, name, rss = rows[i]
+        if name or perms == "---p":
+            kind = "heap_rss" if name == "[heap]" else ("" if name.startswith("[") or not name else "file_rss")
+            out[kind] = out.get(kind, 0.0) + rss
+            i += 1
+            continue
+        # an anonymous run: this mapping and the anonymous ones right after it (an arena: rw-p + ---p)
+        j, end, run_rss = i + 1, hi, rss
+        while j < len(rows) and rows[j][0] == end and not rows[j][3] and rows[j][2] == "---p":
+            end, run_rss, j = rows[j][1], run_rss + rows[j][4], j + 1
+        if j > i + 1 and end - lo == ARENA_RESERVE:
+            out["arena_rss"] += run_rss
+        elif hi - lo == 1 << 20:
+            out["pymalloc_rss"] += rss
+        else:
+            out["anon_rss"] += run_rss
+            maps += 1
+        i = j
+    res = {k: round(v, 1) for k, v in out.items() if k}
+    res["anon_maps"] = float(maps)
+    return res
+
+
 def heap_info() -> Optional[Dict[str, float]]:
-    """``{"in_use_mb", "free_mb", "mmap_mb"}`` of glibc's heap (all arenas; ``mmap_mb``: blocks mapped
-    on their own, numpy's large arrays), or None without ``mallinfo2``."""
+    """``{"in_use_mb", "free_mb", "mmap_mb", "arena_mb"}`` of glibc's heap (all arenas; ``mmap_mb``:
+    blocks mapped on their own, numpy's large arrays; ``arena_mb``: the arenas' size, in use + free),
+    or None without ``mallinfo2``."""
     if _INFO is None:
         return None
     m = _INFO()
     return {"in_use_mb": round((m.uordblks + m.hblkhd) / MB, 1), "free_mb": round(m.fordblks / MB, 1),
-            "mmap_mb": round(m.hblkhd / MB, 1)}
+            "mmap_mb": round(m.hblkhd / MB, 1), "arena_mb": round(m.arena / MB, 1)}
 
 
-__all__ = ["heap_info", "trim"]
+__all__ = ["ARENA_RESERVE", "heap_info", "mappings", "trim"]

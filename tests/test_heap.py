@@ -13,7 +13,7 @@ from runtime import heap
 def test_heap_info_reports_the_heap_in_use_and_trim_runs() -> None:
     blocks = [bytearray(64 * 1024 - 64) for _ in range(200)]  # middle-sized: from the arenas, not mmap
     before = heap.heap_info()
-    assert before is not None and set(before) == {"in_use_mb", "free_mb", "mmap_mb"}
+    assert before is not None and set(before) == {"in_use_mb", "free_mb", "mmap_mb", "arena_mb"}
     assert before["in_use_mb"] >= 12.0  # the 200 blocks above (12.5 MB) are in use
     del blocks
     after = heap.heap_info()

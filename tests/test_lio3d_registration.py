@@ -104,7 +104,8 @@ def test_voxel_map_point_cap_keeps_the_nearest() -> None:
         m.update(c + rng.uniform(-20, 20, (4000, 3)), c)
         assert len(m) <= 5000
         assert np.all(np.diff(m.keys) >= 0) and np.array_equal(m.keys, voxel_keys(m.points, 0.5))
-    assert m.trimmed > 0 and len(m) == 5000 and m.nbytes() == 5000 * (24 + 8 + 24 + 1)
+    # the buffers' capacity: the cap plus one batch, grown by half at most (57 bytes a point)
+    assert m.trimmed > 0 and len(m) == 5000 and 5000 * 57 <= m.nbytes() <= 1.5 * (5000 + 4000) * 57
     # what a last update keeps are the nearest points: the new ones near the sensor are all in
     c = np.array([13.0, 4.0, 0.0])
     near = c + rng.uniform(-2, 2, (300, 3))

@@ -33,7 +33,8 @@ def test_prediction_is_per_second_for_a_stream_and_per_frame_for_keyframes() -> 
     step = np.eye(4)
     step[:3, :3] = se3.so3_exp(np.array([0.0, 0.0, 0.1]))
     step[:3, 3] = [0.12, 0.0, 0.0]  # 1.2 m/s and 1 rad/s over 0.1 s
-    odo.stamps, odo.poses = [0.0, 0.1], [np.eye(4), step]
+    odo.track.append(0.0, np.eye(4))
+    odo.track.append(0.1, step)
     odo.pose, odo.delta = step, step
     odo.velocity = (np.array([1.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))  # per second, as process sets it
     per_frame = odo.prediction()

@@ -30,8 +30,10 @@ from __future__ import annotations
 # the App (docs/architecture.md, "Where a line belongs").
 
 import argparse
+import resource
 import statistics
 import time
+import tracemalloc
 from typing import Any, Dict, List
 
 from runtime.bench._common import check, machine, proc_memory
@@ -45,6 +47,9 @@ EXPLICIT_ONLY = True  # minutes
 #: arrays are about 1.6 MB a copy
 RSS_FLOOR_MB = 8.0
 
+#: numpy's tracemalloc domain (``np.lib.tracemalloc_domain``): its data buffers are traced there
+NUMPY_DOMAIN = 389047
+
 #: the figures whose growth after mid-run is a failure (the trajectory's poses grow by design)
 BOUNDED = ("map_points", "cloud_points", "tiles")
 
@@ -53,6 +58,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=positive_float, default=1800.0, help="simulated seconds (default 1800)")
     p.add_argument("--window", type=positive_float, default=60.0, help="report window in simulated seconds (default 60)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="the twin's noise seed")
+    p.add_argument("--tracemalloc", action="store_true",
+                   help="trace Python's and numpy's allocations too (traced_mb, numpy_traced_mb; slower)")
 
 
 def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
@@ -71,7 +78,16 @@ def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
             map_resets=int(run.counters.get("map_resets", 0)), recovered=int(run.counters.get("recovered", 0)),
         )
     row.update(frames=int(runner.counters.get("frames", 0)), err_max_m=round(err_max, 3),
-               rss_mb=round(proc_memory().get("rss_mb", 0.0), 1), heap_in_use_mb=heap_now.get("in_use_mb"))
+               rss_mb=round(proc_memory().get("rss_mb", 0.0), 1), heap_in_use_mb=heap_now.get("in_use_mb"),
+               heap_free_mb=heap_now.get("free_mb"), heap_mmap_mb=heap_now.get("mmap_mb"),
+               heap_arena_mb=heap_now.get("arena_mb"),
+               page_faults=resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
+    row.update(heap.mappings() or {})
+    if tracemalloc.is_tracing():
+        row["traced_mb"] = round(tracemalloc.get_traced_memory()[0] / 2**20, 1)
+        row["numpy_traced_mb"] = round(sum(
+            s.size for s in tracemalloc.take_snapshot().filter_traces(
+                [tracemalloc.DomainFilter(True, NUMPY_DOMAIN)]).statistics("filename")) / 2**20, 1)
     return row
 
 
@@ -123,8 +139,15 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     seconds = float(getattr(args, "seconds", 1800.0))
     window = float(getattr(args, "window", 60.0))
     cfg = demo_profile_config(seed=int(getattr(args, "seed", 0)), loop_motion=True)
+    trace = bool(getattr(args, "tracemalloc", False))
+    if trace:
+        tracemalloc.start()
     c0, w0 = time.process_time(), time.perf_counter()
-    out = _walk(cfg, seconds, window)
+    try:
+        out = _walk(cfg, seconds, window)
+    finally:
+        if trace:
+            tracemalloc.stop()
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     rows = out["rows"]
     mid, last = rows[(len(rows) - 1) // 2], rows[-1]

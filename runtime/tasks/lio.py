@@ -259,7 +259,7 @@ class LioRunner:
         ``loop_counters``: what the loop side counted (:attr:`LioTask.counters`: frames replaced
         latest-wins, IMU waits and timeouts), for ``session.json``."""
         self.counters.update(loop_counters or {})
-        if self.pipe is None or not self.pipe.run.odometry.poses:
+        if self.pipe is None or not len(self.pipe.run.odometry.track):
             return ""
         folder = atomic.new_session_folder(maps_dir)
         self.pipe.save(folder, {"kind": "lio", "counters": dict(self.counters)},
