@@ -47,6 +47,22 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return first
 
 
+#: A capped buffer is made for the cap plus this share of it at once: a frame's points go in before the
+#: farthest are dropped (the map), or a keyframe's before the cloud is thinned
+HEADROOM = 8
+
+
+def _capacity(cap: int, need: int, limit: int) -> int:
+    """A buffer's new capacity for ``need`` entries. Under a cap (``limit`` > 0) it is made for the
+    cap at once: the pages not written yet cost no memory (the kernel maps them on first touch, and
+    numpy's ``empty`` does not touch them), and a buffer that never moves leaves no hole in glibc's
+    heap; growing by half, each move freed the old buffer into the heap, where it stayed resident.
+    Without a cap it grows by half."""
+    if limit and need <= limit + limit // HEADROOM:
+        return max(cap, limit + limit // HEADROOM)
+    return max(need, cap + cap // 2, 1024)
+
+
 def _insert(buf: np.ndarray, n: int, pos: np.ndarray, values: np.ndarray) -> None:
     """``buf[: n + m] = np.insert(buf[:n], pos, values)`` in place (``pos`` ascending, ``m`` values;
     ``buf`` has room): the map's arrays stay in their buffers instead of a new array per update."""
@@ -64,8 +80,9 @@ class VoxelMap:
     """Bounded local map of points, at most ``max_points_per_voxel`` per voxel of ``voxel_size``,
     none further than ``max_distance`` from the last sensor position.
 
-    Memory (issue 17): the points, keys, normals and pending flags live in buffers that grow by half
-    when full and are updated in place (:func:`_insert`, a compaction for the dropped points); each
+    Memory (issue 17): the points, keys, normals and pending flags live in buffers made for
+    ``max_points`` (:func:`_capacity`) and updated in place (:func:`_insert`, a compaction for the
+    dropped points); each
     update made four new arrays of the map's size that outlived the frame, interleaved with its
     temporaries, and glibc's heap (whose mmap threshold rises to the largest block freed, so arrays
     of a few MB come from the heap) grew around them: +17 MB of free but resident heap in 300 s of
@@ -123,7 +140,7 @@ class VoxelMap:
         cap = self._P.shape[0]
         if n <= cap:
             return
-        cap = max(n, cap + cap // 2, 1024)
+        cap = _capacity(cap, n, self.max_points)
         old = self._n
         P, K, N, Q = np.empty((cap, 3)), np.empty(cap, dtype=np.int64), np.empty((cap, 3)), np.empty(cap, dtype=bool)
         P[:old], K[:old], N[:old], Q[:old] = self.points, self.keys, self.normals, self._pending
@@ -174,8 +191,9 @@ class VoxelMap:
         self._tree = None
 
     def nbytes(self) -> int:
-        """Bytes of the map's buffers (their capacity; not its KD-tree, which scipy allocates outside numpy)."""
-        return int(self._P.nbytes + self._K.nbytes + self._N.nbytes + self._Q.nbytes)
+        """Bytes of the map's points (57 a point: the part of the buffers in use; not its KD-tree,
+        which scipy allocates outside numpy)."""
+        return self._n * int(self._P.itemsize * 3 + self._K.itemsize + self._N.itemsize * 3 + self._Q.itemsize)
 
     def estimate_normals(self, neighbours: int, planarity: float) -> int:
         """Normals of the points added since the last call, from their ``neighbours`` nearest map
@@ -213,11 +231,11 @@ class VoxelCloud:
     to it, so memory stays bounded on any length of run and the cloud stays evenly spread.
 
     Memory (issue 17, a 30 min run): points and intensities are kept as float32 (what ``cloud.pcd``
-    stores) in buffers that grow by half when full, and the voxel keys sorted beside them (in a
-    buffer of the same kind, inserted into in place: a new keys array per add outlived it, as the
+    stores) in buffers made for ``max_points`` (:func:`_capacity`: untouched pages cost nothing), and
+    the voxel keys sorted beside them (inserted in place: a new keys array per add outlived it, as the
     map's did, see :class:`VoxelMap`); a batch's new voxels are found by binary search in those keys.
     So a keyframe costs its own points plus a temporary copy of the keys, not several copies of the
-    whole cloud: 24-36 bytes a point held, where the concatenating version held 40 and made about 60
+    whole cloud: 24 bytes a point held, where the concatenating version held 40 and made about 60
     more of temporaries per add."""
 
     def __init__(self, voxel: float, max_points: int) -> None:
@@ -248,14 +266,14 @@ class VoxelCloud:
         return self._K[: self._n]
 
     def nbytes(self) -> int:
-        """Bytes held by the buffers (their capacity, not only the points in use)."""
-        return int(self._xyz.nbytes + self._inten.nbytes + self._K.nbytes)
+        """Bytes of the points held (24 a point: the part of the buffers in use)."""
+        return self._n * int(self._xyz.itemsize * 3 + self._inten.itemsize + self._K.itemsize)
 
     def _reserve(self, n: int) -> None:
         cap = self._xyz.shape[0]
         if n <= cap:
             return
-        cap = max(n, cap + cap // 2, 1024)
+        cap = _capacity(cap, n, self.max_points)
         xyz = np.empty((cap, 3), dtype=np.float32)
         inten = np.empty(cap, dtype=np.float32)
         keys = np.empty(cap, dtype=np.int64)

@@ -104,8 +104,7 @@ def test_voxel_map_point_cap_keeps_the_nearest() -> None:
         m.update(c + rng.uniform(-20, 20, (4000, 3)), c)
         assert len(m) <= 5000
         assert np.all(np.diff(m.keys) >= 0) and np.array_equal(m.keys, voxel_keys(m.points, 0.5))
-    # the buffers' capacity: the cap plus one batch, grown by half at most (57 bytes a point)
-    assert m.trimmed > 0 and len(m) == 5000 and 5000 * 57 <= m.nbytes() <= 1.5 * (5000 + 4000) * 57
+    assert m.trimmed > 0 and len(m) == 5000 and m.nbytes() == 5000 * (24 + 8 + 24 + 1)
     # what a last update keeps are the nearest points: the new ones near the sensor are all in
     c = np.array([13.0, 4.0, 0.0])
     near = c + rng.uniform(-2, 2, (300, 3))
@@ -154,8 +153,8 @@ def test_voxel_cloud_keeps_the_first_point_per_voxel_in_bounded_buffers() -> Non
     assert len(c) == len(order) and c.points.dtype == np.float32
     assert np.allclose(c.points, np.float32([seen[k][0] for k in order]))
     assert np.allclose(c.intensity, np.float32([seen[k][1] for k in order]))
-    # held: float32 x y z + intensity and an int64 key a point, in buffers at most 1.5x full
-    assert 24 * len(c) <= c.nbytes() <= 36 * len(c) + 24 * 1024
+    # held: float32 x y z + intensity and an int64 key a point
+    assert c.nbytes() == 24 * len(c)
 
 
 def test_adaptive_threshold_blends_with_the_initial_value() -> None:

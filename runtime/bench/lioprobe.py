@@ -72,7 +72,7 @@ def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
     row: Dict[str, Any] = {"t_s": round(t, 1)}
     if run is not None:
         row.update(
-            map_points=len(run.odometry.map), map_mb=round(run.odometry.map.nbytes() / 2**20, 2),
+            map_points=len(run.odometry.map), map_voxels=run.odometry.map.voxels(), map_mb=round(run.odometry.map.nbytes() / 2**20, 2),
             cloud_points=len(run.cloud), cloud_mb=round(run.cloud.nbytes() / 2**20, 2),
             tiles=len(run.grid.tiles), grid_mb=round(run.grid.memory_bytes() / 2**20, 2),
             map_resets=int(run.counters.get("map_resets", 0)), recovered=int(run.counters.get("recovered", 0)),
