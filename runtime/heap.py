@@ -1,10 +1,14 @@
 """glibc's heap: what it holds in use and free (``mallinfo2``), and giving its free pages back (``malloc_trim``).
 
 Why: the many middle-sized blocks of a long run (a 3D odometry's per-frame arrays, the map's
-temporaries of each update; also numpy's arrays of megabytes, since glibc's mmap threshold rises to the
-largest block freed: :func:`configure`) come from glibc's arenas, which keep freed space for reuse; RSS
-then follows the largest the heap ever was, not what is in use (issue 17's 30 min lio bench: arena 60
--> 120 MB while 28 -> 45 MB were in use).
+temporaries of each update; also numpy's arrays of megabytes: glibc's mmap threshold is dynamic, it
+rises to the largest mapped block freed, up to 32 MiB) come from glibc's arenas, which keep freed space
+for reuse; RSS then follows the largest the heap ever was, not what is in use (issue 17's 30 min lio
+bench: arena 60 -> 120 MB while 28 -> 45 MB were in use). What keeps that growth down is not
+allocating long-lived arrays of a growing size (``algos/voxelmap.py``'s buffers); a fixed threshold
+(``mallopt(M_MMAP_THRESHOLD)``, measured on ``scout bench lio-offline``: RSS flat, but 16,000 page
+faults a frame and +70 % CPU at 128 KiB, 7,900 and +38 % at 1 MiB, where glibc's own threshold
+faults 200, the twin's arrays included) was not kept.
 ``malloc_trim(0)`` releases the free pages of every arena (also the ones not at its top, since glibc
 2.8). Both are looked up once through ``ctypes``; on another libc (musl, macOS) or without ``ctypes``
 they are absent and the functions here return None / False, so callers need no platform test.
@@ -50,30 +54,6 @@ if _TRIM is not None:
 _INFO = getattr(_LIBC, "mallinfo2", None)
 if _INFO is not None:
     _INFO.argtypes, _INFO.restype = [], _Mallinfo2
-
-
-_MALLOPT = getattr(_LIBC, "mallopt", None)
-if _MALLOPT is not None:
-    _MALLOPT.argtypes, _MALLOPT.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-
-#: ``mallopt``'s parameter number for the mmap threshold (glibc's malloc.h)
-M_MMAP_THRESHOLD = -3
-
-
-def configure(mmap_threshold: int) -> bool:
-    """Fix glibc's mmap threshold at ``mmap_threshold`` bytes (0: leave glibc's dynamic one); False
-    where there is no ``mallopt`` or glibc refused the value (above 32 MiB). Process-wide.
-
-    Why: glibc's threshold is dynamic, it rises to the size of the largest mmap-ed block freed (up to
-    32 MiB), so after the first frames a 3D map's arrays of 1-6 MB come from the heap, and the heap
-    around them fragments: free but resident space grows (issue 17). Set, it stays (glibc stops
-    adjusting it), and blocks above it are mapped on their own and unmapped when freed. Too low costs
-    page faults: at 128 KiB every frame-sized temporary (a Mid-360 frame's 20,000 points: 480 KB a
-    coordinate array) is faulted in anew, 8,000 faults a frame and +14 ms of CPU (``[lio]
-    heap_mmap_threshold`` has the measured choice)."""
-    if _MALLOPT is None or mmap_threshold <= 0:
-        return False
-    return bool(_MALLOPT(M_MMAP_THRESHOLD, int(mmap_threshold)))
 
 
 def trim() -> bool:
@@ -151,4 +131,4 @@ def heap_info() -> Optional[Dict[str, float]]:
             "mmap_mb": round(m.hblkhd / MB, 1), "arena_mb": round(m.arena / MB, 1)}
 
 
-__all__ = ["ARENA_RESERVE", "configure", "heap_info", "mappings", "trim"]
+__all__ = ["ARENA_RESERVE", "heap_info", "mappings", "trim"]

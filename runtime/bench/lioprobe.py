@@ -16,7 +16,13 @@ Per window: ``map_points`` / ``map_mb`` (the local voxel map: capped by ``[lio] 
 the distance ball), ``cloud_points`` / ``cloud_mb`` (the saved cloud, voxel-filtered, capped by
 ``cloud_max_points``), ``tiles`` / ``grid_mb`` (the height band's occupancy grid), ``poses`` (the
 trajectory the session writes: 28 B a frame, the one thing that must grow), resets and recoveries,
-the largest position error against the simulator's truth in the window, RSS and glibc's heap in use.
+the largest position error against the simulator's truth in the window, RSS and glibc's heap
+(``heap_*_mb``: ``mallinfo2``; in use counts the capped buffers' reserved, untouched pages too), where
+the resident memory is (:func:`runtime.heap.mappings`: ``heap_rss`` the main heap, ``arena_rss`` threads'
+arenas, ``pymalloc_rss``, ``anon_rss`` mapped blocks, ``file_rss``), the process's minor page faults
+so far (``page_faults``: what a lower mmap threshold costs) and, with ``--tracemalloc``, Python's and
+numpy's traced allocations (``traced_mb``, ``numpy_traced_mb``; slower). ``map_voxels``: the voxels
+the map's points occupy (new places, as against more points in the voxels it has).
 
 Verdict: ``bounded`` when the map, cloud and tile counts of the last window are no larger than at the
 middle of the run (deterministic: no tolerance), and RSS at the end is within ``max(8 MB, 3 x MAD)``
@@ -157,9 +163,18 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     tol = max(RSS_FLOOR_MB, 3.0 * statistics.median([abs(v - med) for v in rss]))
     rss_ok = last["rss_mb"] <= mid["rss_mb"] + tol
     runner = out["runner"]
+    half = rows[(len(rows) - 1) // 2:]
+    slopes = {}
+    if len(half) >= 2:  # least-squares slopes over the second half (the figures a reader compares)
+        ts = [r["t_s"] for r in half]
+        for key, unit, per in (("rss_mb", "rss_mb_per_10min", 600.0), ("map_points", "map_points_per_min", 60.0),
+                               ("cloud_points", "cloud_points_per_min", 60.0)):
+            if key in half[-1]:
+                slopes[unit] = round(statistics.linear_regression(ts, [r[key] for r in half]).slope * per, 1)
     return {
         "verdict": "bounded" if not grown and rss_ok else "GROWS",
         "grown_since_mid_run": grown,
+        "second_half_slopes": slopes,
         "rss_mb": {"mid": mid["rss_mb"], "last": last["rss_mb"], "max": max(rss), "tolerance": round(tol, 1),
                    "verdict": "pass" if rss_ok else "FAIL"},
         "simulated_s": seconds,
