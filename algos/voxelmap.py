@@ -20,6 +20,7 @@ changed, used for every correspondence query of a frame.
 
 from __future__ import annotations
 
+import mmap
 from typing import Optional
 
 import numpy as np
@@ -54,13 +55,29 @@ HEADROOM = 8
 
 def _capacity(cap: int, need: int, limit: int) -> int:
     """A buffer's new capacity for ``need`` entries. Under a cap (``limit`` > 0) it is made for the
-    cap at once: the pages not written yet cost no memory (the kernel maps them on first touch, and
-    numpy's ``empty`` does not touch them), and a buffer that never moves leaves no hole in glibc's
-    heap; growing by half, each move freed the old buffer into the heap, where it stayed resident.
-    Without a cap it grows by half."""
+    cap at once (:func:`_buffer`, reserved): the pages not written yet cost no memory, and a buffer
+    that never moves leaves no hole in glibc's heap; growing by half, each move freed the old buffer
+    into the heap, where it stayed resident. Without a cap it grows by half."""
     if limit and need <= limit + limit // HEADROOM:
         return max(cap, limit + limit // HEADROOM)
     return max(need, cap + cap // 2, 1024)
+
+
+def _buffer(rows: int, dtype: type, width: int = 0, reserved: bool = False) -> np.ndarray:
+    """An uninitialised ``(rows,)`` or ``(rows, width)`` array; ``reserved``: in an anonymous memory
+    mapping of its own (pages mapped by the kernel on first touch), not from malloc. Why not
+    ``np.empty``: a block glibc maps is the same on first touch, but one that is never freed keeps
+    glibc's dynamic mmap threshold low (it rises only as mapped blocks are freed), and numpy asks for
+    huge pages on large blocks, so a touched byte made 2 MiB resident. (Memory, not I/O: the mapping
+    is anonymous and private.)"""
+    shape = (rows, width) if width else (rows,)
+    if not reserved:
+        return np.empty(shape, dtype=dtype)
+    count = rows * max(width, 1)
+    private = getattr(mmap, "MAP_PRIVATE", 0) | getattr(mmap, "MAP_ANONYMOUS", 0)  # (Python's default is shared)
+    size = max(count * np.dtype(dtype).itemsize, 1)
+    region = mmap.mmap(-1, size, flags=private) if private else mmap.mmap(-1, size)
+    return np.frombuffer(region, dtype=dtype, count=count).reshape(shape)
 
 
 def _insert(buf: np.ndarray, n: int, pos: np.ndarray, values: np.ndarray) -> None:
@@ -142,7 +159,9 @@ class VoxelMap:
             return
         cap = _capacity(cap, n, self.max_points)
         old = self._n
-        P, K, N, Q = np.empty((cap, 3)), np.empty(cap, dtype=np.int64), np.empty((cap, 3)), np.empty(cap, dtype=bool)
+        r = cap == self.max_points + self.max_points // HEADROOM
+        P, K = _buffer(cap, np.float64, 3, r), _buffer(cap, np.int64, reserved=r)
+        N, Q = _buffer(cap, np.float64, 3, r), _buffer(cap, np.bool_, reserved=r)
         P[:old], K[:old], N[:old], Q[:old] = self.points, self.keys, self.normals, self._pending
         self._P, self._K, self._N, self._Q = P, K, N, Q
 
@@ -274,9 +293,9 @@ class VoxelCloud:
         if n <= cap:
             return
         cap = _capacity(cap, n, self.max_points)
-        xyz = np.empty((cap, 3), dtype=np.float32)
-        inten = np.empty(cap, dtype=np.float32)
-        keys = np.empty(cap, dtype=np.int64)
+        r = cap == self.max_points + self.max_points // HEADROOM
+        xyz, inten = _buffer(cap, np.float32, 3, r), _buffer(cap, np.float32, reserved=r)
+        keys = _buffer(cap, np.int64, reserved=r)
         xyz[: self._n], inten[: self._n], keys[: self._n] = self.points, self.intensity, self._keys
         self._xyz, self._inten, self._K = xyz, inten, keys
 

@@ -5,10 +5,8 @@ temporaries of each update; also numpy's arrays of megabytes: glibc's mmap thres
 rises to the largest mapped block freed, up to 32 MiB) come from glibc's arenas, which keep freed space
 for reuse; RSS then follows the largest the heap ever was, not what is in use (issue 17's 30 min lio
 bench: arena 60 -> 120 MB while 28 -> 45 MB were in use). What keeps that growth down is not
-allocating long-lived arrays of a growing size (``algos/voxelmap.py``'s buffers); a fixed threshold
-(``mallopt(M_MMAP_THRESHOLD)``, measured on ``scout bench lio-offline``: RSS flat, but 16,000 page
-faults a frame and +70 % CPU at 128 KiB, 7,900 and +38 % at 1 MiB, where glibc's own threshold
-faults 200, the twin's arrays included) was not kept.
+allocating long-lived arrays of a growing size (``algos/voxelmap.py``'s buffers), and a fixed mmap
+threshold above the per-frame temporaries (:func:`configure`).
 ``malloc_trim(0)`` releases the free pages of every arena (also the ones not at its top, since glibc
 2.8). Both are looked up once through ``ctypes``; on another libc (musl, macOS) or without ``ctypes``
 they are absent and the functions here return None / False, so callers need no platform test.
@@ -54,6 +52,35 @@ if _TRIM is not None:
 _INFO = getattr(_LIBC, "mallinfo2", None)
 if _INFO is not None:
     _INFO.argtypes, _INFO.restype = [], _Mallinfo2
+
+
+_MALLOPT = getattr(_LIBC, "mallopt", None)
+if _MALLOPT is not None:
+    _MALLOPT.argtypes, _MALLOPT.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+
+#: ``mallopt``'s parameter numbers (glibc's malloc.h)
+M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
+
+
+def configure(mmap_threshold: int) -> bool:
+    """Fix glibc's mmap threshold at ``mmap_threshold`` bytes and its trim threshold at twice that
+    (glibc's own ratio when it adjusts them); 0 leaves glibc's dynamic thresholds. False where there
+    is no ``mallopt`` or glibc refused a value. Process-wide: every caller should pass the same value.
+
+    Why (issue 17, ``scout bench lio-offline``): glibc's threshold starts at 128 KiB and rises to the
+    size of each mapped block freed. A 3D odometry's per-frame temporaries are the size of its map,
+    which grows by a few points a frame, so each frame's largest ones were just above the last
+    threshold: mapped, faulted in page by page and unmapped again, 2,300 page faults a frame (200
+    while freed map buffers of growing size happened to hold it higher, at the price of a fragmented
+    heap). Fixed above them (the map at its cap: 6.7 MB a coordinate copy), they come from the heap,
+    where the space of one frame's temporaries is the next one's; the trim threshold keeps glibc from
+    giving the top of the heap back after every frame (``trim`` does it every ``[lio]
+    heap_trim_interval``). Not lower: at 128 KiB, 16,000 faults a frame and +70 % CPU."""
+    if _MALLOPT is None or mmap_threshold <= 0:
+        return False
+    ok = bool(_MALLOPT(M_MMAP_THRESHOLD, int(mmap_threshold)))
+    return bool(_MALLOPT(M_TRIM_THRESHOLD, 2 * int(mmap_threshold))) and ok
 
 
 def trim() -> bool:
@@ -131,4 +158,4 @@ def heap_info() -> Optional[Dict[str, float]]:
             "mmap_mb": round(m.hblkhd / MB, 1), "arena_mb": round(m.arena / MB, 1)}
 
 
-__all__ = ["ARENA_RESERVE", "heap_info", "mappings", "trim"]
+__all__ = ["ARENA_RESERVE", "configure", "heap_info", "mappings", "trim"]

@@ -57,3 +57,14 @@ def test_mappings_places_resident_memory_by_kind(tmp_path) -> None:
     if sys.platform.startswith("linux"):
         live = heap.mappings()
         assert live is not None and live["file_rss"] > 0
+
+
+def test_configure_fixes_the_mmap_threshold_where_glibc_has_mallopt(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert heap.configure(0) is False  # 0: glibc's dynamic thresholds stay
+    if heap._MALLOPT is not None:
+        calls = []
+        monkeypatch.setattr(heap, "_MALLOPT", lambda k, v: calls.append((k, v)) or 1)
+        assert heap.configure(16 << 20) is True
+        assert calls == [(heap.M_MMAP_THRESHOLD, 16 << 20), (heap.M_TRIM_THRESHOLD, 32 << 20)]
+    monkeypatch.setattr(heap, "_MALLOPT", None)
+    assert heap.configure(16 << 20) is False

@@ -199,7 +199,8 @@ PAIRS = [
             "cloud_voxel", "cloud_max_points", "grid_z_min", "grid_z_max")},
             **{k: "the live task (runtime/tasks/lio.py)" for k in (
                 "enabled", "use_imu", "deskew", "still_samples", "max_imu_wait", "worker", "worker_nice",
-                "min_frame_share", "min_frame_coverage", "heap_trim_interval")},
+                "min_frame_share", "min_frame_coverage", "heap_trim_interval",
+                "heap_mmap_threshold")},
             **{k: "runtime.pipeline3d: a lost stream's recovery" for k in (
                 "recover_after", "recover_radius", "recover_speed", "recover_step", "reinit_after")}},
     ),

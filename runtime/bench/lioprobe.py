@@ -17,9 +17,9 @@ the distance ball), ``cloud_points`` / ``cloud_mb`` (the saved cloud, voxel-filt
 ``cloud_max_points``), ``tiles`` / ``grid_mb`` (the height band's occupancy grid), ``poses`` (the
 trajectory the session writes: 28 B a frame, the one thing that must grow), resets and recoveries,
 the largest position error against the simulator's truth in the window, RSS and glibc's heap
-(``heap_*_mb``: ``mallinfo2``; in use counts the capped buffers' reserved, untouched pages too), where
-the resident memory is (:func:`runtime.heap.mappings`: ``heap_rss`` the main heap, ``arena_rss`` threads'
-arenas, ``pymalloc_rss``, ``anon_rss`` mapped blocks, ``file_rss``), the process's minor page faults
+(``heap_*_mb``: ``mallinfo2``), where the resident memory is (:func:`runtime.heap.mappings`:
+``heap_rss`` the main heap, ``arena_rss`` threads' arenas, ``pymalloc_rss``, ``anon_rss`` mapped
+blocks, among them the map's and the cloud's buffers, ``file_rss``), the process's minor page faults
 so far (``page_faults``: what a lower mmap threshold costs) and, with ``--tracemalloc``, Python's and
 numpy's traced allocations (``traced_mb``, ``numpy_traced_mb``; slower). ``map_voxels``: the voxels
 the map's points occupy (new places, as against more points in the voxels it has).

@@ -110,6 +110,11 @@ class LioSettings(Section, frozen=True, kw_only=True):
         float, doc("live: every this many seconds (frame time) and after a save the worker gives glibc's free "
                    "heap back to the system (malloc_trim; Linux/glibc only), so RSS follows the memory in use, "
                    "not the heap's high-water mark; 0 = never", "s", ge=0)] = 60.0
+    heap_mmap_threshold: Annotated[
+        int, doc("glibc's mmap threshold, fixed when the odometry starts (mallopt; trim threshold twice it; "
+                 "Linux/glibc only, process-wide): above the per-frame arrays of the map's size, which glibc's "
+                 "rising threshold mapped and faulted in anew every frame; 0 = glibc's dynamic one", "bytes",
+                 ge=0, le=32 * 1024 * 1024)] = 16 * 1024 * 1024
     # -- outputs -----------------------------------------------------------------------------------
     cloud_voxel: Annotated[float, doc("cloud.pcd keeps one point per voxel of this size", "m", gt=0.01)] = 0.2
     cloud_max_points: Annotated[

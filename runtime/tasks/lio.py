@@ -110,6 +110,9 @@ class LioRunner:
     def __init__(self, lio: Any, mapping: Any) -> None:
         self.lio = lio
         self.mapping = mapping
+        # process-wide, here because the runner is made in the process that registers (the worker
+        # child, or the service for a thread worker; the offline bench): runtime.heap.configure's why
+        heap.configure(lio.heap_mmap_threshold)
         self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=IMU_WINDOW)
         self.bias: Optional[np.ndarray] = None
         self.pipe: Optional[Pipeline3D] = None
