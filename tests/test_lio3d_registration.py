@@ -153,8 +153,8 @@ def test_voxel_cloud_keeps_the_first_point_per_voxel_in_bounded_buffers() -> Non
     assert len(c) == len(order) and c.points.dtype == np.float32
     assert np.allclose(c.points, np.float32([seen[k][0] for k in order]))
     assert np.allclose(c.intensity, np.float32([seen[k][1] for k in order]))
-    # held: float32 x y z + intensity and an int64 key a point, in buffers at most 1.5x full
-    assert 24 * len(c) <= c.nbytes() <= 36 * len(c) + 24 * 1024
+    # held: float32 x y z + intensity and an int64 key a point
+    assert c.nbytes() == 24 * len(c)
 
 
 def test_adaptive_threshold_blends_with_the_initial_value() -> None:

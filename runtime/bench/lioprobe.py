@@ -16,7 +16,13 @@ Per window: ``map_points`` / ``map_mb`` (the local voxel map: capped by ``[lio] 
 the distance ball), ``cloud_points`` / ``cloud_mb`` (the saved cloud, voxel-filtered, capped by
 ``cloud_max_points``), ``tiles`` / ``grid_mb`` (the height band's occupancy grid), ``poses`` (the
 trajectory the session writes: 28 B a frame, the one thing that must grow), resets and recoveries,
-the largest position error against the simulator's truth in the window, RSS and glibc's heap in use.
+the largest position error against the simulator's truth in the window, RSS and glibc's heap
+(``heap_*_mb``: ``mallinfo2``), where the resident memory is (:func:`runtime.heap.mappings`:
+``heap_rss`` the main heap, ``arena_rss`` threads' arenas, ``pymalloc_rss``, ``anon_rss`` mapped
+blocks, among them the map's and the cloud's buffers, ``file_rss``), the process's minor page faults
+so far (``page_faults``: what a lower mmap threshold costs) and, with ``--tracemalloc``, Python's and
+numpy's traced allocations (``traced_mb``, ``numpy_traced_mb``; slower). ``map_voxels``: the voxels
+the map's points occupy (new places, as against more points in the voxels it has).
 
 Verdict: ``bounded`` when the map, cloud and tile counts of the last window are no larger than at the
 middle of the run (deterministic: no tolerance), and RSS at the end is within ``max(8 MB, 3 x MAD)``
@@ -30,8 +36,10 @@ from __future__ import annotations
 # the App (docs/architecture.md, "Where a line belongs").
 
 import argparse
+import resource
 import statistics
 import time
+import tracemalloc
 from typing import Any, Dict, List
 
 from runtime.bench._common import check, machine, proc_memory
@@ -45,6 +53,9 @@ EXPLICIT_ONLY = True  # minutes
 #: arrays are about 1.6 MB a copy
 RSS_FLOOR_MB = 8.0
 
+#: numpy's tracemalloc domain (``np.lib.tracemalloc_domain``): its data buffers are traced there
+NUMPY_DOMAIN = 389047
+
 #: the figures whose growth after mid-run is a failure (the trajectory's poses grow by design)
 BOUNDED = ("map_points", "cloud_points", "tiles")
 
@@ -53,6 +64,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=positive_float, default=1800.0, help="simulated seconds (default 1800)")
     p.add_argument("--window", type=positive_float, default=60.0, help="report window in simulated seconds (default 60)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="the twin's noise seed")
+    p.add_argument("--tracemalloc", action="store_true",
+                   help="trace Python's and numpy's allocations too (traced_mb, numpy_traced_mb; slower)")
 
 
 def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
@@ -65,13 +78,22 @@ def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
     row: Dict[str, Any] = {"t_s": round(t, 1)}
     if run is not None:
         row.update(
-            map_points=len(run.odometry.map), map_mb=round(run.odometry.map.nbytes() / 2**20, 2),
+            map_points=len(run.odometry.map), map_voxels=run.odometry.map.voxels(), map_mb=round(run.odometry.map.nbytes() / 2**20, 2),
             cloud_points=len(run.cloud), cloud_mb=round(run.cloud.nbytes() / 2**20, 2),
             tiles=len(run.grid.tiles), grid_mb=round(run.grid.memory_bytes() / 2**20, 2),
             map_resets=int(run.counters.get("map_resets", 0)), recovered=int(run.counters.get("recovered", 0)),
         )
     row.update(frames=int(runner.counters.get("frames", 0)), err_max_m=round(err_max, 3),
-               rss_mb=round(proc_memory().get("rss_mb", 0.0), 1), heap_in_use_mb=heap_now.get("in_use_mb"))
+               rss_mb=round(proc_memory().get("rss_mb", 0.0), 1), heap_in_use_mb=heap_now.get("in_use_mb"),
+               heap_free_mb=heap_now.get("free_mb"), heap_mmap_mb=heap_now.get("mmap_mb"),
+               heap_arena_mb=heap_now.get("arena_mb"),
+               page_faults=resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
+    row.update(heap.mappings() or {})
+    if tracemalloc.is_tracing():
+        row["traced_mb"] = round(tracemalloc.get_traced_memory()[0] / 2**20, 1)
+        row["numpy_traced_mb"] = round(sum(
+            s.size for s in tracemalloc.take_snapshot().filter_traces(
+                [tracemalloc.DomainFilter(True, NUMPY_DOMAIN)]).statistics("filename")) / 2**20, 1)
     return row
 
 
@@ -123,8 +145,15 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     seconds = float(getattr(args, "seconds", 1800.0))
     window = float(getattr(args, "window", 60.0))
     cfg = demo_profile_config(seed=int(getattr(args, "seed", 0)), loop_motion=True)
+    trace = bool(getattr(args, "tracemalloc", False))
+    if trace:
+        tracemalloc.start()
     c0, w0 = time.process_time(), time.perf_counter()
-    out = _walk(cfg, seconds, window)
+    try:
+        out = _walk(cfg, seconds, window)
+    finally:
+        if trace:
+            tracemalloc.stop()
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     rows = out["rows"]
     mid, last = rows[(len(rows) - 1) // 2], rows[-1]
@@ -134,9 +163,18 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     tol = max(RSS_FLOOR_MB, 3.0 * statistics.median([abs(v - med) for v in rss]))
     rss_ok = last["rss_mb"] <= mid["rss_mb"] + tol
     runner = out["runner"]
+    half = rows[(len(rows) - 1) // 2:]
+    slopes = {}
+    if len(half) >= 2:  # least-squares slopes over the second half (the figures a reader compares)
+        ts = [r["t_s"] for r in half]
+        for key, unit, per in (("rss_mb", "rss_mb_per_10min", 600.0), ("map_points", "map_points_per_min", 60.0),
+                               ("cloud_points", "cloud_points_per_min", 60.0)):
+            if key in half[-1]:
+                slopes[unit] = round(statistics.linear_regression(ts, [r[key] for r in half]).slope * per, 1)
     return {
         "verdict": "bounded" if not grown and rss_ok else "GROWS",
         "grown_since_mid_run": grown,
+        "second_half_slopes": slopes,
         "rss_mb": {"mid": mid["rss_mb"], "last": last["rss_mb"], "max": max(rss), "tolerance": round(tol, 1),
                    "verdict": "pass" if rss_ok else "FAIL"},
         "simulated_s": seconds,

@@ -110,6 +110,9 @@ class LioRunner:
     def __init__(self, lio: Any, mapping: Any) -> None:
         self.lio = lio
         self.mapping = mapping
+        # process-wide, here because the runner is made in the process that registers (the worker
+        # child, or the service for a thread worker; the offline bench): runtime.heap.configure's why
+        heap.configure(lio.heap_mmap_threshold)
         self.imu: Deque[Tuple[float, np.ndarray, np.ndarray]] = collections.deque(maxlen=IMU_WINDOW)
         self.bias: Optional[np.ndarray] = None
         self.pipe: Optional[Pipeline3D] = None
@@ -259,7 +262,7 @@ class LioRunner:
         ``loop_counters``: what the loop side counted (:attr:`LioTask.counters`: frames replaced
         latest-wins, IMU waits and timeouts), for ``session.json``."""
         self.counters.update(loop_counters or {})
-        if self.pipe is None or not self.pipe.run.odometry.poses:
+        if self.pipe is None or not len(self.pipe.run.odometry.track):
             return ""
         folder = atomic.new_session_folder(maps_dir)
         self.pipe.save(folder, {"kind": "lio", "counters": dict(self.counters)},
