@@ -25,7 +25,7 @@ def test_voxel_map_updates_in_place_with_the_same_points_as_before() -> None:
     rng = np.random.default_rng(7)
     m = VoxelMap(0.5, 4, 1000.0)
     ref = np.zeros((0, 3))
-    buffers = set()
+    moves, prev = 0, None
     for i in range(30):
         new = rng.normal(0.0, 3.0, (800, 3)) + 0.05 * i  # the same places again and again: voxels fill up
         ref = _reference_update(ref, voxel_keys(ref, 0.5), new, 0.5, 4)
@@ -33,9 +33,11 @@ def test_voxel_map_updates_in_place_with_the_same_points_as_before() -> None:
         assert np.array_equal(m.points, ref)
         assert np.array_equal(m.keys, voxel_keys(m.points, 0.5)) and np.all(np.diff(m.keys) >= 0)
         assert np.isnan(m.normals).all() and m._pending.all()
-        buffers.add(id(m._P))
-    # one buffer per growth by half, not a new array per update (30 updates, the map ~8x its first size)
-    assert len(buffers) <= 8, len(buffers)
+        if m._P is not prev:  # (the previous buffer held here: an id() of a freed one can be reused)
+            moves, prev = moves + 1, m._P
+    # one buffer per growth by half (from 1024 rows), not a new array per update
+    grown = int(np.ceil(np.log(m._P.shape[0] / 1024) / np.log(1.5)))
+    assert moves <= 1 + grown < 30, (moves, grown, m._P.shape)
     before = m.points
     m.update(rng.normal(0.0, 3.0, (50, 3)), np.zeros(3))  # the voxels are full: nothing new, same buffer
     assert np.shares_memory(before, m.points)
