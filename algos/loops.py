@@ -541,7 +541,7 @@ class LoopCloser:
         if not len(self.scans):
             return np.zeros((0, 3))
         idx, off = self.scans.arrays()
-        return self._carried(idx, off)
+        return self._carried(idx, off, np.array([nd.odom for nd in self.nodes]))
 
     def correct(self, stamps: np.ndarray, odom_poses: np.ndarray) -> np.ndarray:
         """Corrected poses ``(N, 3)`` of any odom-frame poses stamped ``stamps``: each hangs from the
@@ -553,24 +553,24 @@ class LoopCloser:
             return P.copy()
         ns = np.array([n.stamp for n in self.nodes])
         k = np.clip(np.searchsorted(ns, np.asarray(stamps, dtype=np.float64), side="right") - 1, 0, len(self.nodes) - 1)
-        odo = np.array([n.odom for n in self.nodes])[k]
-        return self._carried(k, se2.between(odo, P))
+        O = np.array([n.odom for n in self.nodes])
+        return self._carried(k, se2.between(O[k], P), O)
 
-    def _carried(self, k: np.ndarray, off: np.ndarray) -> np.ndarray:
+    def _carried(self, k: np.ndarray, off: np.ndarray, O: np.ndarray) -> np.ndarray:
         """Poses ``off`` (odom-frame offsets from node ``k``) carried into the graph's frame by a
         correction that goes from node ``k``'s to node ``k + 1``'s as the pose progresses from one
         node to the next (progress in the node spacing's own units, ``node_distance`` /
         ``node_angle``). Why not node ``k``'s correction alone: then the correction jumps at every
         node, and a relation that spans a node boundary sees the jump (with the interpolation every
         log's relation error went down a little, mit-csail 0.0301 -> 0.0300 m, aces 0.0443 -> 0.0440).
-        Node scans, and scans after the newest node, keep node ``k``'s correction exactly."""
+        Node scans, and scans after the newest node, keep node ``k``'s correction exactly (``O``: the
+        nodes' odometry poses, which the caller has built)."""
         prm = self.params
         G = self.graph.pose_array()
         nearest = se2.compose(G[k], off)
         n = len(self.nodes)
         if n < 2:
             return nearest
-        O = np.array([nd.odom for nd in self.nodes])
         k1 = np.minimum(k + 1, n - 1)
         seg = se2.between(O[k], O[k1])
         done = np.maximum(np.hypot(off[:, 0], off[:, 1]) / prm.node_distance, np.abs(off[:, 2]) / prm.node_angle)
