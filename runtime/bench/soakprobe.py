@@ -115,9 +115,7 @@ class _Rig:
                     lm = slam.live_map(cfg.mapping)
                     if lm is not None:
                         mapper.grid, mapper.map_odom = lm.grid, lm.correction
-                    c = slam.odometry_correction() if cfg.slam.feed_odometry else None
-                    if c is not None:  # live: through the loop to the odometry task, before its next scan
-                        pipe.odometry.set_map_odom(c)
+                    slam.feed(pipe.odometry)  # live: through the loop to the odometry task, before its next scan
 
             pipe.on_registered.append(follow)
         lid = LakibeamEmulator(world, sc, ("127.0.0.1", 9), frequency=10, resolution=0.25, keep_truth=0, seed=seed,

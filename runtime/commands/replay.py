@@ -117,16 +117,14 @@ def replay(
     realtime: bool = False,
     progress: Optional[Progress] = None,
     hooks: Optional[List[Callable[..., None]]] = None,
-    on_pipeline: Optional[Callable[[Any], None]] = None,
+    pipeline: Optional[Any] = None,
 ) -> Dict[str, Any]:
     """Run the pipeline over ``source``; returns the trajectory (``stamps``, ``poses``) and stats.
-    ``on_pipeline`` gets the :class:`runtime.pipeline2d.Pipeline2D` before the first scan (for a hook
-    that talks back to the odometry)."""
+    ``pipeline``: the :class:`runtime.pipeline2d.Pipeline2D` to run (default a new one from ``cfg``),
+    for a hook that talks back to its odometry."""
     from runtime.pipeline2d import Pipeline2D
 
-    pipe = Pipeline2D(cfg.odometry, cfg.deskew)
-    if on_pipeline is not None:
-        on_pipeline(pipe)
+    pipe = pipeline if pipeline is not None else Pipeline2D(cfg.odometry, cfg.deskew)
     for h in hooks or []:
         pipe.on_registered.append(h)
     stamps: List[float] = []
@@ -230,6 +228,9 @@ def _open_source(args: argparse.Namespace, path: Path, cfg: ScoutConfig) -> Any:
 
 def _replay_2d(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any, source: Any) -> int:
     """Scans (+ prior) through the 2D pipeline, the mapper and the back end when configured."""
+    from runtime.pipeline2d import Pipeline2D
+
+    pipe = Pipeline2D(cfg.odometry, cfg.deskew)  # (built here: the back end's hook feeds its odometry)
     mapper = None
     if cfg.mapping.enabled:
         from runtime.tasks.mapping.builder import OfflineMapper
@@ -251,20 +252,17 @@ def _replay_2d(args: argparse.Namespace, path: Path, cfg: ScoutConfig, fmt: Any,
         map_time[0] += time.perf_counter() - t
 
     hooks: List[Callable[..., None]] = [map_hook] if mapper is not None else []
-    pipe_box: List[Any] = []
     if backend is not None:
         def slam_hook(reg: Any) -> None:
             # [slam] feed_odometry: the graph's map->odom to the odometry after each solve, as live
             # (there through the loop, before the odometry's next scan; here before the next scan too)
-            if backend.add(reg) and cfg.slam.feed_odometry:
-                c = backend.odometry_correction()
-                if c is not None:
-                    pipe_box[0].odometry.set_map_odom(c)
+            if backend.add(reg):
+                backend.feed(pipe.odometry)
 
         hooks.append(slam_hook)
     try:
         res = replay(source, cfg, realtime=args.realtime, progress=Progress.for_stream(args.progress, "scout replay"),
-                     hooks=hooks, on_pipeline=pipe_box.append)
+                     hooks=hooks, pipeline=pipe)
     except (OSError, EOFError) as e:  # unreadable / truncated compressed stream
         print(f"scout replay: {path}: read error: {e}", file=sys.stderr)
         return 1

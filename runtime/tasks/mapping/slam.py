@@ -255,6 +255,17 @@ class SlamBackend:
         self._solves_fed = solves
         return self.correction()
 
+    def feed(self, odometry: Any) -> bool:
+        """``[slam] feed_odometry`` on the caller's thread (a replay, ``soak-offline``): after a solve
+        since the last call, the graph's map->odom to ``odometry``
+        (:meth:`algos.odometry.LaserOdometry.set_map_odom`); True when it was given. (Live, the
+        session hands :meth:`odometry_correction` to the loop instead.)"""
+        c = self.odometry_correction() if self.settings.feed_odometry else None
+        if c is None:
+            return False
+        odometry.set_map_odom(c)
+        return True
+
     def live_map(self, mapping: MappingSettings) -> Optional[LiveMap]:
         """After a solve that moved a node at least ``rebuild_min_shift`` from where the live grid
         has it, at most once per ``rebuild_min_interval`` of data time: the grid rebuilt from the
