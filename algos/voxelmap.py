@@ -21,7 +21,7 @@ changed, used for every correspondence query of a frame.
 from __future__ import annotations
 
 import mmap
-from typing import Optional
+from typing import List, Optional, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -63,7 +63,7 @@ def _capacity(cap: int, need: int, limit: int) -> int:
     return max(need, cap + cap // 2, 1024)
 
 
-def _buffer(rows: int, dtype: type, width: int = 0, reserved: bool = False) -> np.ndarray:
+def _buffer(rows: int, dtype: np.dtype, width: int = 0, reserved: bool = False) -> np.ndarray:
     """An uninitialised ``(rows,)`` or ``(rows, width)`` array; ``reserved``: in an anonymous memory
     mapping of its own (pages mapped by the kernel on first touch), not from malloc. Why not
     ``np.empty``: a block glibc maps is the same on first touch, but one that is never freed keeps
@@ -78,6 +78,22 @@ def _buffer(rows: int, dtype: type, width: int = 0, reserved: bool = False) -> n
     size = max(count * np.dtype(dtype).itemsize, 1)
     region = mmap.mmap(-1, size, flags=private) if private else mmap.mmap(-1, size)
     return np.frombuffer(region, dtype=dtype, count=count).reshape(shape)
+
+
+def _regrown(bufs: Sequence[np.ndarray], used: int, need: int, limit: int) -> Optional[List[np.ndarray]]:
+    """Parallel buffers ``bufs`` (same rows) made anew for ``need`` rows by :func:`_capacity`, their
+    first ``used`` rows copied; None when they have room already."""
+    cap = bufs[0].shape[0]
+    if need <= cap:
+        return None
+    cap = _capacity(cap, need, limit)
+    reserved = cap == limit + limit // HEADROOM  # made for the cap (see _capacity)
+    out = []
+    for b in bufs:
+        nb = _buffer(cap, b.dtype, b.shape[1] if b.ndim == 2 else 0, reserved)
+        nb[:used] = b[:used]
+        out.append(nb)
+    return out
 
 
 def _insert(buf: np.ndarray, n: int, pos: np.ndarray, values: np.ndarray) -> None:
@@ -154,16 +170,9 @@ class VoxelMap:
         return int(np.count_nonzero(np.diff(self.keys)) + 1) if self._n else 0
 
     def _reserve(self, n: int) -> None:
-        cap = self._P.shape[0]
-        if n <= cap:
-            return
-        cap = _capacity(cap, n, self.max_points)
-        old = self._n
-        r = cap == self.max_points + self.max_points // HEADROOM
-        P, K = _buffer(cap, np.float64, 3, r), _buffer(cap, np.int64, reserved=r)
-        N, Q = _buffer(cap, np.float64, 3, r), _buffer(cap, np.bool_, reserved=r)
-        P[:old], K[:old], N[:old], Q[:old] = self.points, self.keys, self.normals, self._pending
-        self._P, self._K, self._N, self._Q = P, K, N, Q
+        grown = _regrown((self._P, self._K, self._N, self._Q), self._n, n, self.max_points)
+        if grown is not None:
+            self._P, self._K, self._N, self._Q = grown
 
     def update(self, points_world: np.ndarray, sensor_position: np.ndarray) -> None:
         """Add points (world frame), then drop those further than ``max_distance`` from the sensor,
@@ -289,15 +298,9 @@ class VoxelCloud:
         return self._n * int(self._xyz.itemsize * 3 + self._inten.itemsize + self._K.itemsize)
 
     def _reserve(self, n: int) -> None:
-        cap = self._xyz.shape[0]
-        if n <= cap:
-            return
-        cap = _capacity(cap, n, self.max_points)
-        r = cap == self.max_points + self.max_points // HEADROOM
-        xyz, inten = _buffer(cap, np.float32, 3, r), _buffer(cap, np.float32, reserved=r)
-        keys = _buffer(cap, np.int64, reserved=r)
-        xyz[: self._n], inten[: self._n], keys[: self._n] = self.points, self.intensity, self._keys
-        self._xyz, self._inten, self._K = xyz, inten, keys
+        grown = _regrown((self._xyz, self._inten, self._K), self._n, n, self.max_points)
+        if grown is not None:
+            self._xyz, self._inten, self._K = grown
 
     def add(self, points: np.ndarray, intensity: Optional[np.ndarray] = None) -> None:
         """Add world points (and their intensities; zeros when absent)."""
