@@ -149,7 +149,7 @@ class LioRunner:
         for a partial frame (:meth:`_partial`: not registered)."""
         offsets = np.asarray(cloud.time_offsets, dtype=np.float64)
         ts = float(cloud.stamp) + offsets
-        t_ref = float(ts.max()) if ts.size else float(cloud.stamp)
+        t_ref = frame_end(cloud)
         partial = self._partial(t_ref, offsets)  # (while waiting too: the still start fills the window)
         if self.pipe is None:
             if not self.lio.use_imu:
@@ -157,12 +157,12 @@ class LioRunner:
             else:
                 self.counters["waiting_still"] += 1
                 return None
-        c0 = time.process_time()
-        xyz = np.asarray(cloud.xyz, dtype=np.float64)
         if partial:
             self.counters["partial"] += 1
             self.counters["thin"] += partial == "thin"
             return None
+        c0 = time.process_time()
+        xyz = np.asarray(cloud.xyz, dtype=np.float64)
         odo = self.pipe.run.odometry
         dt_prev = odo.stamps[-1] - odo.stamps[-2] if len(odo.stamps) >= 2 else 0.0
         v, w = motion_rates(odo.delta, dt_prev)
