@@ -290,12 +290,13 @@ class Odometry3D:
 
     def process(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray] = None,
                 time_scaled: bool = False, imu_motion: Optional[ImuMotion] = None,
-                start: Optional[np.ndarray] = None) -> Frame3D:
+                start: Optional[np.ndarray] = None, prepared: Optional[tuple] = None) -> Frame3D:
         """Register one frame (sensor-frame points, deskewed to ``stamp`` if they need it);
         ``time_scaled``: the frames are samples of a continuous stream; ``imu_motion``: the IMU's
         motion since the last frame (see :meth:`prediction`); ``start``: the registration's start in
-        place of the prediction (a lost odometry's relocalisation, :mod:`algos.relocalise3d`)."""
-        frame, source, fi = self.preprocess(points)
+        place of the prediction (a lost odometry's relocalisation, :mod:`algos.relocalise3d`);
+        ``prepared``: :meth:`preprocess` of ``points`` when the caller has it already (that search)."""
+        frame, source, fi = prepared if prepared is not None else self.preprocess(points)
         pred = self.prediction(imu_rotation, stamp if time_scaled else None, imu_motion if time_scaled else None)
         if start is not None:
             # the held pose moves with the start's correction, so the last motion (deskew, velocity)

@@ -107,9 +107,13 @@ class Pipeline3D:
         (:meth:`_recovery_start`)."""
         c0 = time.process_time()
         odo = self.run.odometry
-        start = self._recovery_start(points, stamp, imu_rotation, imu_motion) if time_scaled else None
+        c = self.lio
+        lost = time_scaled and 0 < c.recover_after <= self.lost_run and not odo.map.empty
+        # while lost, the frame's points are prepared once, for the search and the registration
+        prepared = odo.preprocess(points) if lost else None
+        start = self._recovery_start(prepared[1], stamp, imu_rotation, imu_motion) if prepared is not None else None
         rejected_before = odo.rejected
-        f = odo.process(points, stamp, imu_rotation, time_scaled, imu_motion, start)
+        f = odo.process(points, stamp, imu_rotation, time_scaled, imu_motion, start, prepared)
         if odo.rejected > rejected_before:
             self.lost_run += 1
         else:
@@ -120,19 +124,20 @@ class Pipeline3D:
         self.run.counters["frames"] += 1
         if f.keyframe and f.frame_world.shape[0]:
             self.run.counters["keyframes"] += 1
-        if f.keyframe and f.frame_world.shape[0] and not self.map_resets_at:  # (see _recovery_start)
-            inten = None if intensity is None else np.asarray(intensity)[f.frame_index]
-            self.run.cloud.add(f.frame_world, inten)
-            r, a = band_scan(f.frame_world, f.pose[:3, 3], self.lio.grid_z_min, self.lio.grid_z_max)
-            if r.size:
-                self.run.grid.integrate((float(f.pose[0, 3]), float(f.pose[1, 3]), 0.0), r, a, stamp=stamp)
+            if not self.map_resets_at:  # (see _recovery_start)
+                inten = None if intensity is None else np.asarray(intensity)[f.frame_index]
+                self.run.cloud.add(f.frame_world, inten)
+                r, a = band_scan(f.frame_world, f.pose[:3, 3], self.lio.grid_z_min, self.lio.grid_z_max)
+                if r.size:
+                    self.run.grid.integrate((float(f.pose[0, 3]), float(f.pose[1, 3]), 0.0), r, a, stamp=stamp)
         elif not f.frame_world.shape[0] and f.keyframe:
             self.run.counters["empty"] += 1
         return f
 
-    def _recovery_start(self, points: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray],
+    def _recovery_start(self, source: np.ndarray, stamp: float, imu_rotation: Optional[np.ndarray],
                         imu_motion: Optional[ImuMotion]) -> Optional[np.ndarray]:
-        """While lost (``recover_after`` frames rejected in a row): a start for the registration found by
+        """While lost (``recover_after`` frames rejected in a row; ``source``: the frame's registration
+        points, :meth:`algos.odometry3d.Odometry3D.preprocess`): a start for the registration found by
         :func:`algos.relocalise3d.search_translation` around the held pose, within ``recover_speed`` x
         the time since the last registered frame (at most ``recover_radius``), or None (the prediction
         stands). Lost longer than ``reinit_after`` with nothing found: the local map starts anew at
@@ -141,13 +146,10 @@ class Pipeline3D:
         they would show every wall twice, offset by that error (a Nav2 map with ghost walls), and
         grow with every reset (``session.json``'s ``map_resets_at`` says from when they stopped)."""
         c, odo = self.lio, self.run.odometry
-        if c.recover_after <= 0 or self.lost_run < c.recover_after or odo.map.empty:
-            return None
         self.run.counters["recover_tries"] += 1
         held = odo.prediction(imu_rotation, stamp, imu_motion)
         lost_for = float(stamp) - self.registered_at if self.registered_at is not None else math.inf
         radius = min(c.recover_radius, c.recover_speed * lost_for + c.recover_step)
-        _frame, source, _fi = odo.preprocess(points)
         if source.shape[0] < odo.p.min_inliers:
             return None  # too few points to find the map with, or to seed a new one
         reinit = 0 < c.reinit_after < lost_for
