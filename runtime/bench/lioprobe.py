@@ -36,13 +36,14 @@ from __future__ import annotations
 # the App (docs/architecture.md, "Where a line belongs").
 
 import argparse
+import math
 import resource
 import statistics
 import time
 import tracemalloc
 from typing import Any, Dict, List
 
-from runtime.bench._common import check, machine, proc_memory
+from runtime.bench._common import check, machine, proc_memory, slope
 from runtime.commands.common import nonneg_int, positive_float
 
 NAME = "lio-offline"
@@ -68,7 +69,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="trace Python's and numpy's allocations too (traced_mb, numpy_traced_mb; slower)")
 
 
-def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
+def _row(t: float, runner: Any) -> Dict[str, Any]:
     """The sizes of what grows with the map, RSS and the heap, at simulated ``t``."""
     from runtime import heap
 
@@ -83,7 +84,7 @@ def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
             tiles=len(run.grid.tiles), grid_mb=round(run.grid.memory_bytes() / 2**20, 2),
             map_resets=int(run.counters.get("map_resets", 0)), recovered=int(run.counters.get("recovered", 0)),
         )
-    row.update(frames=int(runner.counters.get("frames", 0)), err_max_m=round(err_max, 3),
+    row.update(frames=int(runner.counters.get("frames", 0)),
                rss_mb=round(proc_memory().get("rss_mb", 0.0), 1), heap_in_use_mb=heap_now.get("in_use_mb"),
                heap_free_mb=heap_now.get("free_mb"), heap_mmap_mb=heap_now.get("mmap_mb"),
                heap_arena_mb=heap_now.get("arena_mb"),
@@ -98,43 +99,42 @@ def _row(t: float, runner: Any, err_max: float) -> Dict[str, Any]:
 
 
 def _walk(cfg: Any, seconds: float, window: float) -> Dict[str, Any]:
-    """Every message of the twin through the runner; a row per ``window`` of simulated time."""
-    import math
-
+    """Every message of the twin through the runner; a row per ``window`` of simulated time, whose
+    ``err_max_m`` is the largest position error in it against the truth, anchored at the first frame
+    as the demo's ground_truth.tum is (:func:`runtime.sim.lio_walk.anchored_truth`)."""
     import numpy as np
 
-    from algos import se2
     from runtime.messages import ImuSample
-    from runtime.sim.lio_walk import scenario, twin_stream
+    from runtime.sim.lio_walk import anchored_truth, scenario, twin_stream
     from runtime.tasks.lio import LioRunner
 
     runner = LioRunner(cfg.lio, cfg.mapping)
     sc = scenario(cfg)
     rows: List[Dict[str, Any]] = []
     next_t = window
-    map_from_world: Any = None
-    err_max = 0.0
+    cuts: List[int] = []  # per row, the frames registered before it
+    stamps: List[float] = []
+    poses: List[List[float]] = []
     for m in twin_stream(cfg, seconds):
         if isinstance(m, ImuSample):
             runner.add_imu(m)
             continue
         f = runner.process(m)
         if f is not None:
-            # the position error against the truth, anchored at the first frame as the demo's
-            # ground_truth.tum is (runtime.sim.lio_walk): the truth in the odometry's frame
-            est = np.array([f.pose[0, 3], f.pose[1, 3], math.atan2(f.pose[1, 0], f.pose[0, 0])])
-            world = sc.poses_at(np.array([f.stamp]))[0]
-            if map_from_world is None:
-                map_from_world = se2.inverse(se2.compose(world, se2.inverse(est)))
-            truth = se2.compose(map_from_world, world)
-            err_max = max(err_max, math.hypot(est[0] - truth[0], est[1] - truth[1]))
+            stamps.append(f.stamp)
+            poses.append([float(f.pose[0, 3]), float(f.pose[1, 3]), math.atan2(f.pose[1, 0], f.pose[0, 0])])
         t = float(m.stamp)
         if t >= next_t:
-            rows.append(_row(t, runner, err_max))
-            err_max = 0.0
+            rows.append(_row(t, runner))
+            cuts.append(len(stamps))
             next_t += window
     if not rows or rows[-1]["t_s"] < seconds - window / 2:
-        rows.append(_row(seconds, runner, err_max))
+        rows.append(_row(seconds, runner))
+        cuts.append(len(stamps))
+    st, P = np.asarray(stamps), np.asarray(poses).reshape(-1, 3)
+    err = np.hypot(*(P[:, :2] - anchored_truth(sc, st, P)[:, :2]).T) if st.size else np.zeros(0)
+    for r, a, b in zip(rows, [0] + cuts[:-1], cuts):  # the frames registered in the row's window
+        r["err_max_m"] = round(float(err[a:b].max()), 3) if b > a else 0.0
     return {"rows": rows, "runner": runner}
 
 
@@ -165,12 +165,12 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     runner = out["runner"]
     half = rows[(len(rows) - 1) // 2:]
     slopes = {}
-    if len(half) >= 2:  # least-squares slopes over the second half (the figures a reader compares)
-        ts = [r["t_s"] for r in half]
-        for key, unit, per in (("rss_mb", "rss_mb_per_10min", 600.0), ("map_points", "map_points_per_min", 60.0),
-                               ("cloud_points", "cloud_points_per_min", 60.0)):
-            if key in half[-1]:
-                slopes[unit] = round(statistics.linear_regression(ts, [r[key] for r in half]).slope * per, 1)
+    ts = [r["t_s"] for r in half]  # least-squares slopes over the second half (the figures a reader compares)
+    for key, unit, per in (("rss_mb", "rss_mb_per_10min", 600.0), ("map_points", "map_points_per_min", 60.0),
+                           ("cloud_points", "cloud_points_per_min", 60.0)):
+        s = slope(ts, [r[key] for r in half]) if key in half[-1] else math.nan
+        if math.isfinite(s):
+            slopes[unit] = round(s * per, 1)
     return {
         "verdict": "bounded" if not grown and rss_ok else "GROWS",
         "grown_since_mid_run": grown,

@@ -122,7 +122,7 @@ def run_walk(cfg: Any, duration: float, keep: Optional[Callable[[int, float], bo
         stamps.append(f.stamp)
         poses.append([float(f.pose[0, 3]), float(f.pose[1, 3]), math.atan2(f.pose[1, 0], f.pose[0, 0])])
     st, ps = np.asarray(stamps), np.asarray(poses).reshape(-1, 3)
-    truth = _anchored_truth(sc, st, ps)
+    truth = anchored_truth(sc, st, ps)
     res = WalkResult(runner, st, ps, truth, clouds)
     if st.size >= 2:
         a = ate(st, ps, st, truth, 0.02)
@@ -130,7 +130,7 @@ def run_walk(cfg: Any, duration: float, keep: Optional[Callable[[int, float], bo
     return res
 
 
-def _anchored_truth(sc: Scenario, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
+def anchored_truth(sc: Scenario, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """The scenario's planar poses at ``stamps`` in the odometry's frame (anchored at the first pose,
     as the demo's ``ground_truth.tum``)."""
     if stamps.size == 0:
@@ -210,5 +210,5 @@ def demo_profile_config(profile: str = "handheld-3d", seed: int = 0, loop_motion
     return msgspec.structs.replace(cfg, sim=msgspec.structs.replace(cfg.sim, loop_motion=loop_motion))
 
 
-__all__ = ["WalkResult", "demo_profile_config", "keep_stamps", "latest_wins", "run_walk", "scenario", "starved_twin",
+__all__ = ["WalkResult", "anchored_truth", "demo_profile_config", "keep_stamps", "latest_wins", "run_walk", "scenario", "starved_twin",
            "twin_stream"]
